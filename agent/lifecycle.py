@@ -1,0 +1,34 @@
+"""Process lifecycle helpers shared by the agent and world processes."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import sys
+
+PR_SET_PDEATHSIG = 1
+
+
+def end_on_signals() -> None:
+    """Turn SIGTERM and SIGINT into SystemExit, so ``with`` blocks close Zenoh sessions."""
+
+    def stop(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+
+def die_with_parent(parent_pid: int | None) -> None:
+    """Ask Linux to SIGTERM this process when its launcher dies (no orphans, even after
+    kill -9 of the launcher). No-op elsewhere, or when ``parent_pid`` is None."""
+    if parent_pid is None or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the launcher died before prctl took effect
+        raise SystemExit(1)

@@ -1,0 +1,179 @@
+"""One control tick of one agent, as a pure function of its config, state and inputs.
+
+Frames. The agent computes in its *working frame*: the common compass frame when the
+scenario gives it a compass, otherwise its own body frame at the current tick. Observer
+states are kept in the working frame; without a compass they are carried into the next
+tick's body frame by the agent's own rotation w * dt (exact: the world holds w over the
+tick). Vectors received from neighbour j are in j's working frame and are turned into ours
+by the measured relative heading theta_j - theta_i (no compass) or not at all (compass).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent import laws
+from agent.config import AgentConfig
+from agent.wire import Command, Estimate, Sensing
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """What an agent carries from one tick to the next.
+
+    Attributes
+    ----------
+    estimates : (K, 2)
+        Observer states for the current tick, working frame.
+    velocity : (2,)
+        Own velocity of the previous tick in the current working frame, m/s.
+    prev_theta_tilde, prev_w : float
+        Last tick's heading error (rad) and applied turn rate (rad/s); used by the
+        backward-difference theta_d rate. ``has_history`` is False before the first tick.
+    """
+
+    estimates: np.ndarray
+    velocity: np.ndarray
+    prev_theta_tilde: float = 0.0
+    prev_w: float = 0.0
+    has_history: bool = False
+
+
+@dataclass(frozen=True)
+class StepResult:
+    state: AgentState
+    command: Command
+    estimate: Estimate
+    """The message for the neighbours, for the next tick."""
+
+
+def initial_state(cfg: AgentConfig, first: Sensing) -> AgentState:
+    """State at tick 0. A target leader starts its v_T estimate at v_T(0) (Theorem 2)."""
+    estimates = np.array(cfg.initial_estimates, dtype=float).reshape(cfg.n_estimates, 2)
+    if cfg.is_target_leader:
+        estimates[0] = _working_vectors(cfg, first, first.references)[0]
+    return AgentState(estimates=estimates, velocity=np.zeros(2))
+
+
+def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimate:
+    """The estimate message of ``state`` for ``tick`` (used for the initial round)."""
+    return Estimate(sender=cfg.agent_id, tick=tick, estimates=state.estimates, velocity=state.velocity)
+
+
+def _own_heading(cfg: AgentConfig, sensing: Sensing) -> float:
+    """The agent's heading in its working frame."""
+    return sensing.compass if cfg.compass else 0.0
+
+
+def _working_vectors(cfg: AgentConfig, sensing: Sensing, body_vectors: np.ndarray) -> np.ndarray:
+    """Body-frame vectors (..., 2) expressed in the working frame."""
+    if not cfg.compass:
+        return body_vectors
+    return body_vectors @ laws.rotation(sensing.compass).T
+
+
+def _from_neighbours(cfg: AgentConfig, sensing: Sensing, vectors: np.ndarray) -> np.ndarray:
+    """Neighbour vectors (m, ..., 2) in their senders' frames -> our working frame."""
+    if cfg.compass:
+        return vectors
+    c, s = np.cos(sensing.rel_headings), np.sin(sensing.rel_headings)
+    shape = (-1,) + (1,) * (vectors.ndim - 2)
+    c, s = c.reshape(shape), s.reshape(shape)
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def agent_step(
+    cfg: AgentConfig,
+    state: AgentState,
+    sensing: Sensing,
+    neighbour_estimates: np.ndarray,
+    neighbour_velocities: np.ndarray,
+) -> StepResult:
+    """Compute one tick.
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+    state : AgentState
+        State for ``sensing.tick``.
+    sensing : Sensing
+        This tick's measurements.
+    neighbour_estimates : (m, K, 2)
+        Neighbours' observer states for this tick, each in its sender's frame.
+    neighbour_velocities : (m, 2)
+        Neighbours' velocities of the previous tick, each in its sender's frame, m/s.
+
+    Returns
+    -------
+    StepResult
+        New state for the next tick, the command of this tick, and the message to the
+        neighbours for the next tick.
+    """
+    g = cfg.gains
+    heading = _own_heading(cfg, sensing)
+    p_ij = -_working_vectors(cfg, sensing, sensing.rel_positions)
+    z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances))
+    nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
+    nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
+    refs = None if sensing.references is None else _working_vectors(cfg, sensing, sensing.references)
+    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
+
+    est = state.estimates
+    est_rate = np.empty_like(est)
+    for k in range(cfg.n_estimates):
+        s = laws.consensus_sum(est[k], nbr_est[:, k, :], None if refs is None else refs[k])
+        est_rate[k] = -g.alpha[k] * sigma(s)
+
+    if cfg.is_target_leader:
+        v_t, e_t = refs
+        u = g.k_t * e_t + v_t
+    else:
+        u = laws.formation_term(p_ij, z, g.k_a) + _estimate_feedthrough(cfg, est)
+
+    theta_tilde = laws.heading_error(u, heading)
+    v = laws.clamp(float(np.hypot(u[0], u[1]) * np.cos(theta_tilde)), cfg.v_max)
+    own_velocity = v * np.array([np.cos(heading), np.sin(heading)])
+
+    if cfg.theta_d_rate == "paper":
+        if cfg.is_target_leader:
+            accel = _working_vectors(cfg, sensing, sensing.reference_rate)
+            u_dot = accel + g.k_t * (refs[0] - own_velocity)
+        else:
+            u_dot = laws.formation_term_rate(p_ij, z, g.k_a, own_velocity, nbr_vel) + _estimate_feedthrough(
+                cfg, est_rate
+            )
+        theta_d_rate = laws.theta_d_rate_paper(u, u_dot)
+    elif state.has_history:
+        theta_d_rate = laws.theta_d_rate_backward(theta_tilde, state.prev_theta_tilde, state.prev_w, cfg.dt)
+    else:
+        theta_d_rate = 0.0
+
+    w = laws.clamp(-g.c * theta_tilde + theta_d_rate, cfg.w_max)
+    next_est = est + cfg.dt * est_rate
+    if not cfg.compass:
+        # Carry frame-attached vectors into the next tick's body frame.
+        turn_back = laws.rotation(-w * cfg.dt).T
+        next_est = next_est @ turn_back
+        own_velocity = own_velocity @ turn_back
+
+    new_state = AgentState(
+        estimates=next_est,
+        velocity=own_velocity,
+        prev_theta_tilde=theta_tilde,
+        prev_w=w,
+        has_history=True,
+    )
+    command = Command(
+        sender=cfg.agent_id, tick=sensing.tick, v=v, w=w, theta_tilde=theta_tilde, u=u, estimates=est
+    )
+    return StepResult(new_state, command, outgoing_estimate(cfg, new_state, sensing.tick + 1))
+
+
+def _estimate_feedthrough(cfg: AgentConfig, est: np.ndarray) -> np.ndarray:
+    """How the estimates enter u: flocking + v^; target + v^_T + k_T e^_T."""
+    if cfg.law == "flocking":
+        return est[0]
+    return est[0] + cfg.gains.k_t * est[1]

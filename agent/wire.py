@@ -1,0 +1,296 @@
+"""The wire contract: every key expression and every message schema of a run.
+
+Nothing else in the project spells a key or packs a message. A message is a msgpack array
+``[version, run_id, kind, sender, tick, body]``; ``body`` is a kind-specific array of plain
+floats and ints. Sender 0 is the world; agents are 1..N. Decoding validates everything and
+raises :class:`WireError` with a short reason, which receivers count and drop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import msgpack
+import numpy as np
+
+WIRE_VERSION = 1
+WORLD_ID = 0
+ROOT = "zflock"
+MAX_PAYLOAD = 1 << 16  # bytes; the largest real message (sensing of 50 neighbours) is ~3 kB
+
+
+class Kind(IntEnum):
+    HELLO = 0  # agent -> neighbours on its estimate key, before the run: proves the route
+    PROBE = 1  # world -> agent on its sensing key, before the run: proves the route
+    READY = 2  # agent -> world on its command key: "I heard the world and every neighbour"
+    SENSE = 3  # world -> agent: measurements of one tick
+    ESTIMATE = 4  # agent -> neighbours: observer state for the next tick
+    COMMAND = 5  # agent -> world: (v, w) of one tick plus what the recorder logs
+    STOP = 6  # world -> agent: the run is over (body: reason)
+    STATUS = 7  # world -> anyone listening: progress
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message of this run; ``reason`` names why."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run: ``zflock/<run_id>/<channel>/<id>``."""
+
+    run_id: str
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.run_id}"
+
+    def sense(self, agent: int) -> str:
+        return f"{self.prefix}/sense/{agent}"
+
+    def estimate(self, agent: int) -> str:
+        return f"{self.prefix}/est/{agent}"
+
+    def command(self, agent: int) -> str:
+        return f"{self.prefix}/cmd/{agent}"
+
+    def status(self) -> str:
+        return f"{self.prefix}/status"
+
+    def alive_world(self) -> str:
+        return f"{self.prefix}/alive/world"
+
+    def alive_agent(self, agent: int) -> str:
+        return f"{self.prefix}/alive/agent/{agent}"
+
+    def alive_agents(self) -> str:
+        return f"{self.prefix}/alive/agent/*"
+
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    @staticmethod
+    def channel_of(key: str) -> str:
+        """The channel part (``sense``, ``est``, ``cmd``, ...) of a key of any run."""
+        parts = key.split("/")
+        return parts[2] if len(parts) > 2 and parts[0] == ROOT else ""
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """What the world measures for one agent at one tick, in the agent's body frame.
+
+    Attributes
+    ----------
+    rel_positions : (m, 2)
+        p_j - p_i for each neighbour j (in the agent's neighbour order), body frame, m.
+    rel_headings : (m,)
+        theta_j - theta_i wrapped to (-pi, pi], rad.
+    compass : float or None
+        The agent's own heading theta_i, rad, when the scenario gives it a compass.
+    references : (K, 2) or None
+        The signals the agent is pinned to, body frame: flocking ``[v0]`` (m/s); target
+        leader ``[v_T, e_T]`` (m/s, m). None for agents without that right.
+    reference_rate : (2,) or None
+        Target leader only: the target's acceleration, body frame, m/s^2.
+    """
+
+    tick: int
+    t: float
+    rel_positions: np.ndarray
+    rel_headings: np.ndarray
+    compass: float | None = None
+    references: np.ndarray | None = None
+    reference_rate: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What agent ``sender`` tells its neighbours for tick ``tick``.
+
+    Vectors are in the sender's working frame at ``tick`` (its body frame then, or the
+    common compass frame).
+
+    Attributes
+    ----------
+    estimates : (K, 2)
+        Observer states x^_j(tick).
+    velocity : (2,)
+        The sender's own velocity p_j' of tick - 1, m/s (zero at tick 0).
+    """
+
+    sender: int
+    tick: int
+    estimates: np.ndarray
+    velocity: np.ndarray
+
+
+@dataclass(frozen=True)
+class Command:
+    """Agent -> world for one tick: the inputs, plus what the recorder logs.
+
+    Attributes
+    ----------
+    v, w : float
+        m/s, rad/s (after the agent's own actuator limits).
+    theta_tilde : float
+        rad.
+    u : (2,)
+        Desired velocity, agent's working frame, m/s.
+    estimates : (K, 2)
+        Observer states of this tick, agent's working frame.
+    """
+
+    sender: int
+    tick: int
+    v: float
+    w: float
+    theta_tilde: float
+    u: np.ndarray
+    estimates: np.ndarray
+
+
+def _floats(values: np.ndarray) -> list[float]:
+    return np.asarray(values, dtype=float).ravel().tolist()
+
+
+class Codec:
+    """Packs and unpacks the messages of one run (one run id, one observer count K)."""
+
+    def __init__(self, run_id: str, n_estimates: int):
+        self.run_id = run_id
+        self.k = n_estimates
+        self._packer = msgpack.Packer(use_bin_type=True)
+
+    def _pack(self, kind: Kind, sender: int, tick: int, body: list) -> bytes:
+        return self._packer.pack([WIRE_VERSION, self.run_id, int(kind), sender, tick, body])
+
+    # -- encoders -------------------------------------------------------------------
+    def hello(self, sender: int) -> bytes:
+        return self._pack(Kind.HELLO, sender, -1, [])
+
+    def probe(self) -> bytes:
+        return self._pack(Kind.PROBE, WORLD_ID, -1, [])
+
+    def ready(self, sender: int, pid: int) -> bytes:
+        return self._pack(Kind.READY, sender, -1, [pid])
+
+    def stop(self, tick: int, reason: str) -> bytes:
+        return self._pack(Kind.STOP, WORLD_ID, tick, [reason])
+
+    def status(self, tick: int, body: dict) -> bytes:
+        return self._pack(Kind.STATUS, WORLD_ID, tick, [body])
+
+    def sense(self, s: Sensing) -> bytes:
+        body = [
+            s.t,
+            _floats(s.rel_positions),
+            _floats(s.rel_headings),
+            s.compass,
+            None if s.references is None else _floats(s.references),
+            None if s.reference_rate is None else _floats(s.reference_rate),
+        ]
+        return self._pack(Kind.SENSE, WORLD_ID, s.tick, body)
+
+    def estimate(self, e: Estimate) -> bytes:
+        return self._pack(Kind.ESTIMATE, e.sender, e.tick, [_floats(e.estimates), _floats(e.velocity)])
+
+    def command(self, c: Command) -> bytes:
+        body = [c.v, c.w, c.theta_tilde, _floats(c.u), _floats(c.estimates)]
+        return self._pack(Kind.COMMAND, c.sender, c.tick, body)
+
+    # -- decoder --------------------------------------------------------------------
+    def decode(self, payload: bytes) -> tuple[Kind, int, int, object]:
+        """Return ``(kind, sender, tick, message)``; raise WireError for anything invalid.
+
+        ``message`` is a Sensing, Estimate or Command for those kinds, the pid for READY,
+        the reason for STOP, the dict for STATUS, and None for HELLO and PROBE.
+        """
+        if len(payload) > MAX_PAYLOAD:
+            raise WireError("oversized")
+        try:
+            msg = msgpack.unpackb(payload, raw=False)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise WireError("undecodable") from exc
+        if not isinstance(msg, list) or len(msg) != 6:
+            raise WireError("not an envelope")
+        version, run_id, kind, sender, tick, body = msg
+        if version != WIRE_VERSION:
+            raise WireError("version")
+        if run_id != self.run_id:
+            raise WireError("run id")
+        if type(kind) is not int or kind not in Kind._value2member_map_:
+            raise WireError("kind")
+        if type(sender) is not int or sender < 0 or type(tick) is not int or not isinstance(body, list):
+            raise WireError("header")
+        kind = Kind(kind)
+        try:
+            return kind, sender, tick, self._body(kind, sender, tick, body)
+        except WireError:
+            raise
+        except (TypeError, ValueError, IndexError) as exc:
+            raise WireError(f"{kind.name.lower()} body") from exc
+
+    def _body(self, kind: Kind, sender: int, tick: int, body: list) -> object:
+        if kind in (Kind.HELLO, Kind.PROBE):
+            return None
+        if kind is Kind.READY:
+            (pid,) = body
+            if type(pid) is not int:
+                raise WireError("ready body")
+            return pid
+        if kind is Kind.STOP:
+            (reason,) = body
+            return str(reason)
+        if kind is Kind.STATUS:
+            (info,) = body
+            if not isinstance(info, dict):
+                raise WireError("status body")
+            return info
+        if kind is Kind.SENSE:
+            t, rel_pos, rel_head, compass, refs, ref_rate = body
+            rel_head = _vector(rel_head, None)
+            return Sensing(
+                tick=tick,
+                t=_finite(t),
+                rel_positions=_vector(rel_pos, 2 * rel_head.size).reshape(-1, 2),
+                rel_headings=rel_head,
+                compass=None if compass is None else _finite(compass),
+                references=None if refs is None else _vector(refs, 2 * self.k).reshape(self.k, 2),
+                reference_rate=None if ref_rate is None else _vector(ref_rate, 2),
+            )
+        if kind is Kind.ESTIMATE:
+            estimates, velocity = body
+            return Estimate(
+                sender=sender,
+                tick=tick,
+                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
+                velocity=_vector(velocity, 2),
+            )
+        v, w, theta_tilde, u, estimates = body
+        return Command(
+            sender=sender,
+            tick=tick,
+            v=_finite(v),
+            w=_finite(w),
+            theta_tilde=_finite(theta_tilde),
+            u=_vector(u, 2),
+            estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
+        )
+
+
+def _finite(x: object) -> float:
+    if type(x) not in (float, int) or not math.isfinite(x):
+        raise WireError("non-finite or non-numeric value")
+    return float(x)
+
+
+def _vector(values: object, size: int | None) -> np.ndarray:
+    if not isinstance(values, list) or (size is not None and len(values) != size):
+        raise WireError("wrong vector length")
+    return np.array([_finite(x) for x in values], dtype=float)

@@ -1,0 +1,1 @@
+"""Command line, launcher, in-process reference and run-folder tools."""

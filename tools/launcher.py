@@ -1,0 +1,193 @@
+"""Start a run as separate OS processes (one world, one per agent) and supervise them.
+
+Every child runs in its own process group (a terminal Ctrl-C reaches only the launcher,
+which then ends the children in order) and is told to die with the launcher (Linux
+PDEATHSIG), so no process outlives a run: not at the end, not on Ctrl-C, not when a child
+fails, not when the launcher itself is killed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from agent.transport import ZenohTransport, zenoh_config
+from agent.wire import Codec, Keys, Kind, WireError
+from world.scenario import Scenario
+
+POLL_S = 0.05
+EXIT_GRACE_S = 10.0
+TERM_GRACE_S = 3.0
+
+
+@dataclass
+class Child:
+    role: str
+    popen: subprocess.Popen
+    log: Path
+
+    def last_error_line(self) -> str:
+        try:
+            lines = [ln for ln in self.log.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+
+@dataclass
+class RunResult:
+    ok: bool
+    out: Path
+    metrics: dict
+    failure: str = ""
+    children: list[Child] = field(default_factory=list)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def new_run_id() -> str:
+    return "r" + secrets.token_hex(4)
+
+
+def launch_run(
+    scenario: Scenario,
+    scenario_source: str,
+    out: Path,
+    *,
+    run_id: str | None = None,
+    on_status: Callable[[dict], None] | None = None,
+    python: str = sys.executable,
+) -> RunResult:
+    """Run ``scenario`` distributed on loopback; returns when every process has ended.
+
+    ``scenario_source`` is what the world process loads (a built-in name or a path); the
+    world applies ``scenario.seed`` to it.
+    """
+    run_id = run_id or new_run_id()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "agents").mkdir(exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    port = free_port()
+    world_ep = f"tcp/127.0.0.1:{port}"
+    me = str(os.getpid())
+    start = time.perf_counter()
+    children: list[Child] = []
+
+    def spawn(role: str, args: list[str]) -> Child:
+        name = role.replace(" ", "_")
+        log = logs / f"{name}.log"
+        with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
+            popen = subprocess.Popen(
+                [python, *args, "--parent-pid", me], stdout=stdout, stderr=err, start_new_session=True
+            )
+        child = Child(role, popen, log)
+        children.append(child)
+        return child
+
+    failure = ""
+    statuses: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        world = spawn(
+            "world",
+            ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
+             "--run-id", run_id, "--listen", world_ep],
+        )
+        for i in range(1, scenario.n + 1):
+            cfg_path = out / "agents" / f"agent_{i}.json"
+            scenario.agent_config(i, run_id).save(cfg_path)
+            spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), "--connect", world_ep,
+                                 "--listen", "tcp/127.0.0.1:0"])
+        with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
+            codec = Codec(run_id, 1)
+            tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
+            failure = _supervise(children, world, statuses, codec, on_status)
+    except KeyboardInterrupt:
+        failure = "interrupted (Ctrl-C): every process of the run was ended"
+    finally:
+        _end_all(children)
+    wall = time.perf_counter() - start
+    return _finish(out, scenario, children, failure, wall)
+
+
+def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str:
+    """Wait for the world to finish and the agents to exit; '' or what went wrong."""
+    world_done_at = None
+    while True:
+        try:
+            payload = statuses.get(timeout=POLL_S)
+            kind, _, _, body = codec.decode(payload)
+            if kind is Kind.STATUS and on_status is not None:
+                on_status(body)
+        except (queue.Empty, WireError):
+            pass
+        for child in children:
+            rc = child.popen.poll()
+            if rc is not None and rc != 0:
+                detail = child.last_error_line()
+                return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
+        if world.popen.poll() == 0:
+            world_done_at = world_done_at or time.monotonic()
+            if all(c.popen.poll() is not None for c in children):
+                return ""
+            if time.monotonic() - world_done_at > EXIT_GRACE_S:
+                late = [c.role for c in children if c.popen.poll() is None]
+                return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
+        elif any(c.popen.poll() is not None for c in children if c is not world):
+            gone = next(c for c in children if c is not world and c.popen.poll() is not None)
+            return f"{gone.role} (pid {gone.popen.pid}) exited before the run ended"
+
+
+def _end_all(children: list[Child]) -> None:
+    """SIGTERM every live child, then SIGKILL what is left after a grace period."""
+    live = [c for c in children if c.popen.poll() is None]
+    for c in live:
+        _signal_group(c.popen, signal.SIGTERM)
+    deadline = time.monotonic() + TERM_GRACE_S
+    for c in live:
+        try:
+            c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            _signal_group(c.popen, signal.SIGKILL)
+            c.popen.wait()
+
+
+def _signal_group(popen: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(popen.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float) -> RunResult:
+    path = out / "metrics.json"
+    metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
+    pids = {c.role: c for c in children}
+    metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
+        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in pids.values()
+    ]
+    metrics["wall_s"] = wall
+    metrics["speedup_over_realtime"] = scenario.duration / wall
+    metrics["clock"] = scenario.clock
+    if failure:
+        metrics["status"] = "failed"
+        metrics["failure"] = failure
+    path.write_text(json.dumps(metrics, indent=1))
+    return RunResult(ok=not failure, out=out, metrics=metrics, failure=failure, children=children)

@@ -1,0 +1,1 @@
+"""Kinematics, sensing, scenarios, the recorder and the world process."""

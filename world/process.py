@@ -1,0 +1,184 @@
+"""The world process: owns simulated time in lockstep, senses, integrates, records.
+
+Tick k+1 starts only after every agent's command of tick k has arrived. Before tick 0 the
+world PROBEs every agent's sensing key until that agent answers READY (which it does only
+once it has heard the world and all its neighbours): when all are READY, every route of the
+run is proven to exist.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from agent.transport import Transport
+from agent.wire import Codec, Keys, Kind, WireError
+from world.model import WorldModel
+from world.record import Recorder, edge_distance_errors, prepare_run_folder, write_results
+from world.scenario import Scenario
+
+TOKEN = "token"
+
+
+class WorldError(RuntimeError):
+    """The run cannot go on; the message says why in one line."""
+
+
+class _Silence(Exception):
+    pass
+
+
+def run_world(
+    scenario: Scenario,
+    transport: Transport,
+    run_id: str,
+    out: Path | None,
+    *,
+    retry_s: float = 0.02,
+    ready_timeout_s: float = 60.0,
+    silence_timeout_s: float = 30.0,
+    status_every_s: float = 0.25,
+) -> dict:
+    """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
+    keys = Keys(run_id)
+    codec = Codec(run_id, 1)
+    n = scenario.n
+    if out is not None:
+        scenario = prepare_run_folder(out, scenario, run_id, scenario.clock)
+    world = WorldModel(scenario)
+    recorder = Recorder(world, out)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    rejected: Counter = Counter()
+    agent_ids = range(1, n + 1)
+
+    for i in agent_ids:
+        transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
+    transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
+    send_sense = {i: transport.publisher(keys.sense(i)) for i in agent_ids}
+    send_status = transport.publisher(keys.status())
+    transport.declare_token(keys.alive_world())
+
+    alive: set[int] = set()
+    ready: dict[int, int] = {}
+
+    def receive(timeout: float):
+        try:
+            source, payload = inbox.get(timeout=timeout)
+        except queue.Empty:
+            raise _Silence from None
+        if source == TOKEN:
+            key, is_alive = payload
+            agent = int(key.rsplit("/", 1)[1])
+            if is_alive:
+                alive.add(agent)
+            elif agent in alive:
+                raise WorldError(f"agent {agent} disappeared (liveliness token dropped)")
+            return None
+        try:
+            kind, sender, tick, body = codec.decode(payload)
+        except WireError as exc:
+            rejected[exc.reason] += 1
+            return None
+        if sender != source:
+            rejected["sender"] += 1
+            return None
+        return kind, sender, tick, body
+
+    start = time.perf_counter()
+    failure = None
+    tick = -1
+    try:
+        # --- readiness ------------------------------------------------------------
+        probe = codec.probe()
+        deadline = time.monotonic() + ready_timeout_s
+        next_send = 0.0
+        while len(ready) < n:
+            now = time.monotonic()
+            if now >= deadline:
+                missing = [i for i in agent_ids if i not in ready]
+                raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {missing} never reported READY")
+            if now >= next_send:
+                for i in agent_ids:
+                    if i not in ready:
+                        send_sense[i](probe)
+                next_send = now + retry_s
+            try:
+                msg = receive(max(0.0, next_send - now))
+            except _Silence:
+                continue
+            if msg is not None and msg[0] is Kind.READY:
+                ready[msg[1]] = msg[3]
+        ready_s = time.perf_counter() - start
+
+        # --- lockstep -------------------------------------------------------------
+        loop_start = time.perf_counter()
+        last_status = loop_start
+        commands: dict[int, object] = {}
+        for tick in range(scenario.ticks):
+            for i, sensing in zip(agent_ids, world.sense_all(tick)):
+                send_sense[i](codec.sense(sensing))
+            while len(commands) < n:
+                try:
+                    msg = receive(silence_timeout_s)
+                except _Silence:
+                    missing = [i for i in agent_ids if i not in commands]
+                    raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
+                if msg is None:
+                    continue
+                kind, sender, msg_tick, body = msg
+                if kind is Kind.COMMAND and msg_tick == tick:
+                    commands[sender] = body
+            ordered = [commands[i] for i in agent_ids]
+            commands = {}
+            inputs = world.inputs_of(ordered)
+            recorder.record(tick, ordered, inputs)
+            world.advance(inputs)
+            now = time.perf_counter()
+            if now - last_status >= status_every_s:
+                send_status(codec.status(tick, _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))))
+                last_status = now
+        loop_s = time.perf_counter() - loop_start
+    except WorldError as exc:
+        failure = str(exc)
+    finally:
+        reason = failure or "end of run"
+        for i in agent_ids:
+            send_sense[i](codec.stop(tick, reason))
+        recorder.close()
+
+    if failure is not None:
+        if recorder.count > 0:
+            write_results(out, scenario, recorder, {"status": "failed", "failure": failure})
+        raise WorldError(failure)
+    extra = {
+        "status": "ok",
+        "clock": scenario.clock,
+        "run_id": run_id,
+        "ready_s": ready_s,
+        "loop_wall_s": loop_s,
+        "ticks_per_s": scenario.ticks / loop_s,
+        "speedup_over_realtime": scenario.duration / loop_s,
+        "rejected_messages": dict(rejected),
+        "processes": [{"role": "world", "pid": os.getpid()}]
+        + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
+    }
+    return write_results(out, scenario, recorder, extra)
+
+
+def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
+    d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
+    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
+    return {
+        "tick": tick,
+        "ticks": ticks,
+        "t": float(recorder.t[tick]),
+        "ticks_per_s": rate,
+        "max_distance_error_m": float(np.abs(d).max()),
+        "max_heading_error_rad": float(np.abs(recorder.heading_errors[tick]).max()),
+        "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
+    }

@@ -1,0 +1,561 @@
+"""Scenario files: reading, validation, the built-ins, and each agent's share.
+
+A scenario is a TOML file (format in the README). ``load_scenario`` returns a frozen
+:class:`Scenario` or raises :class:`ScenarioError` whose message is one line naming the
+file, the field and the problem. Soft problems (the theorem's conditions fail but the run is
+well defined) become ``Scenario.warnings``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import MISSING, dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from agent.config import AgentConfig, Gains
+from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
+from world.sensing import NoiseModel
+from world.signals import VELOCITY_PROFILES
+
+CLOCKS = ("lockstep",)
+LAWS = ("flocking",)
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario; the message is one line: ``file: field: problem``."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Agent ids are 1..n; arrays are indexed 0..n-1.
+
+    Attributes
+    ----------
+    desired : (n, 2)
+        p*, m.
+    edges : (a, 2)
+        0-based (i, j) with i < j, in file order.
+    initial_poses : (n, 3) or None
+        Explicit [x m, y m, theta rad]; None means draw from ``initial_box`` with ``seed``.
+    initial_box : ((xmin, xmax), (ymin, ymax)) m, used when initial_poses is None.
+    """
+
+    source: str
+    name: str
+    law: str
+    clock: str
+    dt: float
+    duration: float
+    seed: int
+    tolerance: float
+    desired: np.ndarray
+    edges: np.ndarray
+    gains: Gains
+    observer: str
+    observer_epsilon: float
+    theta_d_rate: str
+    compass: bool
+    v0: object
+    pinned: tuple[int, ...]
+    initial_poses: np.ndarray | None
+    initial_box: tuple[tuple[float, float], tuple[float, float]]
+    initial_estimates: np.ndarray
+    v_max: float | None
+    w_max: float | None
+    noise: NoiseModel
+    rigidity_rank: int
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def n(self) -> int:
+        return self.desired.shape[0]
+
+    @property
+    def a(self) -> int:
+        return self.edges.shape[0]
+
+    @property
+    def ticks(self) -> int:
+        """Lockstep rounds: ticks 0..T with T = duration / dt (the last is not integrated)."""
+        return int(round(self.duration / self.dt)) + 1
+
+    @property
+    def desired_distances(self) -> np.ndarray:
+        """d_ij per edge, (a,), m."""
+        diff = self.desired[self.edges[:, 0]] - self.desired[self.edges[:, 1]]
+        return np.hypot(diff[:, 0], diff[:, 1])
+
+    @property
+    def gamma0(self) -> float:
+        """sup ||dv0/dt||, computed from the v0 profile (PAPER_NOTES 2), m/s^2."""
+        return self.v0.acceleration_bound()
+
+    def neighbours(self, agent: int) -> np.ndarray:
+        """0-based neighbour indices of 0-based ``agent``, ascending."""
+        e = self.edges
+        return np.sort(np.concatenate([e[e[:, 0] == agent, 1], e[e[:, 1] == agent, 0]]))
+
+    def with_poses(self, poses: np.ndarray) -> "Scenario":
+        return _replace(self, initial_poses=np.asarray(poses, dtype=float))
+
+    def with_seed(self, seed: int) -> "Scenario":
+        return _replace(self, seed=int(seed))
+
+    def resolved_initial_poses(self) -> np.ndarray:
+        """Initial poses (n, 3): the explicit ones, or drawn from the box with the seed."""
+        if self.initial_poses is not None:
+            return self.initial_poses
+        rng = np.random.default_rng([self.seed, 0])
+        (x0, x1), (y0, y1) = self.initial_box
+        xy = rng.uniform([x0, y0], [x1, y1], size=(self.n, 2))
+        theta = rng.uniform(-math.pi, math.pi, size=self.n)
+        return np.column_stack([xy, theta])
+
+    def agent_config(self, agent_id: int, run_id: str) -> AgentConfig:
+        """Agent ``agent_id`` (1-based)'s own part: neighbours, distances, gains, rights."""
+        i = agent_id - 1
+        nbrs = self.neighbours(i)
+        d = np.hypot(*(self.desired[nbrs] - self.desired[i]).T)
+        return AgentConfig(
+            run_id=run_id,
+            agent_id=agent_id,
+            neighbours=tuple(int(j) + 1 for j in nbrs),
+            distances=tuple(float(x) for x in d),
+            law=self.law,
+            gains=self.gains,
+            observer=self.observer,
+            observer_epsilon=self.observer_epsilon,
+            theta_d_rate=self.theta_d_rate,
+            compass=self.compass,
+            pinned=agent_id in self.pinned,
+            dt=self.dt,
+            initial_estimates=tuple(tuple(float(x) for x in e) for e in self.initial_estimates[i]),
+            v_max=self.v_max,
+            w_max=self.w_max,
+        )
+
+
+def _replace(s: Scenario, **changes) -> Scenario:
+    values = {f.name: getattr(s, f.name) for f in fields(s)}
+    values.update(changes)
+    return Scenario(**values)
+
+
+# --------------------------------------------------------------------------------------
+# Reading
+
+
+class _Table:
+    """Typed access to one TOML table that remembers which keys were read."""
+
+    def __init__(self, data: dict, where: str, source: str):
+        self.data, self.where, self.source, self.used = data, where, source, set()
+
+    def fail(self, key: str | None, problem: str) -> ScenarioError:
+        name = f"{self.where}.{key}" if self.where and key else (key or self.where or "<top>")
+        return ScenarioError(f"{self.source}: {name}: {problem}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default=None):
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def number(self, key: str, default: float | None = None, *, positive=False, nonnegative=False) -> float:
+        if key not in self.data:
+            if default is None:
+                raise self.fail(key, "missing")
+            self.used.add(key)
+            return default
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(key, f"expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(key, f"must be finite, got {value}")
+        if positive and not value > 0:
+            raise self.fail(key, f"must be > 0, got {value:g}")
+        if nonnegative and value < 0:
+            raise self.fail(key, f"must be >= 0, got {value:g}")
+        return value
+
+    def optional_number(self, key: str, *, positive=False) -> float | None:
+        return self.number(key, positive=positive) if key in self.data else None
+
+    def integer(self, key: str, default: int | None = None) -> int:
+        if key not in self.data:
+            if default is None:
+                raise self.fail(key, "missing")
+            return default
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, f"expected an integer, got {value!r}")
+        return value
+
+    def string(self, key: str, default: str | None = None, choices: tuple[str, ...] | None = None) -> str:
+        if key not in self.data:
+            if default is None:
+                raise self.fail(key, "missing")
+            return default
+        value = self.raw(key)
+        if not isinstance(value, str):
+            raise self.fail(key, f"expected a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.fail(key, f"{value!r} is not one of {', '.join(choices)}")
+        return value
+
+    def boolean(self, key: str, default: bool) -> bool:
+        if key not in self.data:
+            return default
+        value = self.raw(key)
+        if not isinstance(value, bool):
+            raise self.fail(key, f"expected true or false, got {value!r}")
+        return value
+
+    def table(self, key: str, required: bool = True) -> "_Table":
+        if key not in self.data:
+            if required:
+                raise self.fail(key, "missing table")
+            return _Table({}, f"{self.where}.{key}" if self.where else key, self.source)
+        value = self.raw(key)
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a table, got {value!r}")
+        return _Table(value, f"{self.where}.{key}" if self.where else key, self.source)
+
+    def matrix(self, key: str, columns: int, rows: int | None = None) -> np.ndarray:
+        value = self.raw(key)
+        if value is None:
+            raise self.fail(key, "missing")
+        if not isinstance(value, list) or not value:
+            raise self.fail(key, f"expected a non-empty list of {columns}-element lists")
+        for r, row in enumerate(value):
+            ok = isinstance(row, list) and len(row) == columns
+            if not ok or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in row):
+                raise self.fail(f"{key}[{r}]", f"expected {columns} numbers, got {row!r}")
+            if not all(math.isfinite(x) for x in row):
+                raise self.fail(f"{key}[{r}]", f"must be finite, got {row!r}")
+        if rows is not None and len(value) != rows:
+            raise self.fail(key, f"expected {rows} rows (one per agent), got {len(value)}")
+        return np.array(value, dtype=float)
+
+    def reject_unknown(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise self.fail(unknown[0], "unknown key")
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("world.scenarios").iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_source(name_or_path: str) -> tuple[str, str]:
+    """(label, TOML text) for a built-in name or a file path."""
+    if name_or_path in builtin_names():
+        return name_or_path, resources.files("world.scenarios").joinpath(f"{name_or_path}.toml").read_text()
+    path = Path(name_or_path)
+    try:
+        return str(path), path.read_text()
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such file, and not a built-in scenario ({', '.join(builtin_names())})")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}")
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    label, text = resolve_source(name_or_path)
+    return parse_scenario(text, label)
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: TOML syntax error: {exc}")
+    top = _Table(data, "", source)
+    law = top.string("law", "flocking", LAWS)
+    clock = top.string("clock", "lockstep", CLOCKS)
+    dt = top.number("dt", positive=True)
+    if dt > 1.0:
+        raise top.fail("dt", f"{dt:g} s is not a control period (expected <= 1 s)")
+    duration = top.number("duration", positive=True)
+    if duration < dt:
+        raise top.fail("duration", f"{duration:g} s is shorter than dt = {dt:g} s")
+    if duration / dt > 1e7:
+        raise top.fail("duration", f"{duration / dt:.3g} ticks is too many (at most 1e7)")
+    seed = top.integer("seed", 0)
+    if seed < 0:
+        raise top.fail("seed", f"must be >= 0, got {seed}")
+    name = top.string("name", Path(source).stem)
+    tolerance = top.number("tolerance", 0.005, positive=True)
+
+    formation = top.table("formation")
+    desired = formation.matrix("positions", 2)
+    n = desired.shape[0]
+    if n < 2:
+        raise formation.fail("positions", f"need at least 2 agents, got {n}")
+    edges = _read_edges(formation, n)
+    formation.reject_unknown()
+    rank = _check_rigidity(formation, desired, edges)
+    warnings = []
+    a = edges.shape[0]
+    if a != 2 * n - 3:
+        warnings.append(
+            f"{source}: formation.edges: a = {a} edges but 2n - 3 = {2 * n - 3}: infinitesimally rigid, "
+            "not minimally rigid; Theorem 1 assumes minimal rigidity (R R^T > 0), the gradient law "
+            "still converges locally (Krick et al.)"
+        )
+
+    gains_t = top.table("gains")
+    gains = Gains(
+        k_a=gains_t.number("k_a", positive=True),
+        c=gains_t.number("c", positive=True),
+        alpha=(gains_t.number("alpha", positive=True),),
+    )
+    gains_t.reject_unknown()
+
+    obs = top.table("observer", required=False)
+    observer = obs.string("kind", "sign", OBSERVER_KINDS)
+    epsilon = obs.number("epsilon", 1e-3, positive=True)
+    theta_d_rate = obs.string("theta_d_rate", "paper", THETA_D_RATE_MODES)
+    compass = obs.boolean("compass", observer == "sign")
+    obs.reject_unknown()
+    if observer == "sign" and not compass:
+        raise obs.fail(
+            "compass", "observer 'sign' needs compass = true: componentwise sgn is not rotation-equivariant, "
+            "so all agents must share one frame (use 'unit' or 'boundary' without a compass)"
+        )
+
+    v0_t = top.table("v0")
+    profile_name = v0_t.string("profile", choices=tuple(VELOCITY_PROFILES))
+    pinned = _read_ids(v0_t, "known_by", n)
+    if not pinned:
+        raise v0_t.fail("known_by", "no agent knows v0 (Theorem 1 needs at least one)")
+    v0 = _read_profile(v0_t, VELOCITY_PROFILES[profile_name], profile_name)
+    v0_t.reject_unknown()
+    gamma0 = v0.acceleration_bound()
+    if not gains.alpha[0] > gamma0:
+        warnings.append(
+            f"{source}: gains.alpha: alpha = {gains.alpha[0]:g} <= gamma0 = sup||dv0/dt|| = {gamma0:g} m/s^2: "
+            "Theorem 1's condition fails"
+        )
+
+    initial = top.table("initial", required=False)
+    poses, box = None, ((-0.3, 0.3), (-0.3, 0.3))
+    if initial.has("poses"):
+        if initial.has("box"):
+            raise initial.fail("box", "give either poses or box, not both")
+        poses = initial.matrix("poses", 3, rows=n)
+    elif initial.has("box"):
+        b = initial.matrix("box", 2, rows=2)
+        if not (b[0, 0] < b[0, 1] and b[1, 0] < b[1, 1]):
+            raise initial.fail("box", f"expected [[xmin, xmax], [ymin, ymax]] with min < max, got {b.tolist()}")
+        box = ((b[0, 0], b[0, 1]), (b[1, 0], b[1, 1]))
+    estimates = np.zeros((n, 1, 2))
+    if initial.has("estimates"):
+        estimates = initial.matrix("estimates", 2, rows=n).reshape(n, 1, 2)
+    initial.reject_unknown()
+
+    limits = top.table("limits", required=False)
+    v_max = limits.optional_number("v_max", positive=True)
+    w_max = limits.optional_number("w_max", positive=True)
+    limits.reject_unknown()
+
+    noise_t = top.table("noise", required=False)
+    noise = NoiseModel(
+        range_std=noise_t.number("range_std", 0.0, nonnegative=True),
+        bearing_std=noise_t.number("bearing_std", 0.0, nonnegative=True),
+        heading_std=noise_t.number("heading_std", 0.0, nonnegative=True),
+    )
+    noise_t.reject_unknown()
+    top.reject_unknown()
+
+    return Scenario(
+        source=source,
+        name=name,
+        law=law,
+        clock=clock,
+        dt=dt,
+        duration=duration,
+        seed=seed,
+        tolerance=tolerance,
+        desired=desired,
+        edges=edges,
+        gains=gains,
+        observer=observer,
+        observer_epsilon=epsilon,
+        theta_d_rate=theta_d_rate,
+        compass=compass,
+        v0=v0,
+        pinned=pinned,
+        initial_poses=poses,
+        initial_box=box,
+        initial_estimates=estimates,
+        v_max=v_max,
+        w_max=w_max,
+        noise=noise,
+        rigidity_rank=rank,
+        warnings=tuple(warnings),
+    )
+
+
+def _read_ids(table: _Table, key: str, n: int) -> tuple[int, ...]:
+    value = table.raw(key)
+    if value is None:
+        raise table.fail(key, "missing")
+    if not isinstance(value, list) or any(isinstance(x, bool) or not isinstance(x, int) for x in value):
+        raise table.fail(key, f"expected a list of agent ids, got {value!r}")
+    for x in value:
+        if not 1 <= x <= n:
+            raise table.fail(key, f"agent id {x} out of range 1..{n}")
+    if len(set(value)) != len(value):
+        raise table.fail(key, f"repeated agent id in {value}")
+    return tuple(sorted(value))
+
+
+def _read_edges(formation: _Table, n: int) -> np.ndarray:
+    value = formation.raw("edges")
+    if value is None:
+        raise formation.fail("edges", "missing")
+    if not isinstance(value, list) or not value:
+        raise formation.fail("edges", "expected a non-empty list of [i, j] pairs")
+    seen = set()
+    out = []
+    for k, e in enumerate(value):
+        where = f"edges[{k}]"
+        if not isinstance(e, list) or len(e) != 2 or any(isinstance(x, bool) or not isinstance(x, int) for x in e):
+            raise formation.fail(where, f"expected [i, j] with integer agent ids, got {e!r}")
+        i, j = e
+        for x in (i, j):
+            if not 1 <= x <= n:
+                raise formation.fail(where, f"agent id {x} out of range 1..{n}")
+        if i == j:
+            raise formation.fail(where, f"self edge ({i}, {j})")
+        key = (min(i, j), max(i, j))
+        if key in seen:
+            raise formation.fail(where, f"duplicate edge ({i}, {j})")
+        seen.add(key)
+        out.append((key[0] - 1, key[1] - 1))
+    return np.array(out, dtype=int)
+
+
+def rigidity_matrix(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """R(p): row k = [.. (p_i - p_j)^T at i .. (p_j - p_i)^T at j ..], shape (a, 2n)."""
+    a, n = edges.shape[0], positions.shape[0]
+    r = np.zeros((a, 2 * n))
+    for k, (i, j) in enumerate(edges):
+        d = positions[i] - positions[j]
+        r[k, 2 * i : 2 * i + 2] = d
+        r[k, 2 * j : 2 * j + 2] = -d
+    return r
+
+
+def _connected(n: int, edges: np.ndarray) -> bool:
+    reached, frontier = {0}, [0]
+    while frontier:
+        i = frontier.pop()
+        for a, b in edges:
+            for x, y in ((a, b), (b, a)):
+                if x == i and y not in reached:
+                    reached.add(y)
+                    frontier.append(y)
+    return len(reached) == n
+
+
+def _check_rigidity(formation: _Table, desired: np.ndarray, edges: np.ndarray) -> int:
+    n = desired.shape[0]
+    if not _connected(n, edges):
+        raise formation.fail("edges", "graph is not connected")
+    for k, (i, j) in enumerate(edges):
+        if np.allclose(desired[i], desired[j]):
+            raise formation.fail("positions", f"agents {i + 1} and {j + 1} of edge {k} have the same desired position")
+    rank = int(np.linalg.matrix_rank(rigidity_matrix(desired, edges)))
+    if rank != 2 * n - 3:
+        raise formation.fail(
+            "edges", f"rank R(p*) = {rank} != 2n - 3 = {2 * n - 3}: the formation is not infinitesimally rigid"
+        )
+    return rank
+
+
+def _read_profile(table: _Table, cls, name: str):
+    kwargs = {}
+    for f in fields(cls):
+        if table.has(f.name):
+            kwargs[f.name] = table.number(f.name)
+        elif f.default is MISSING:
+            raise table.fail(f.name, f"missing (profile {name!r} needs it)")
+    return cls(**kwargs)
+
+
+
+# --------------------------------------------------------------------------------------
+# Writing
+
+
+def scenario_to_dict(s: Scenario) -> dict:
+    """The scenario as TOML-shaped data (initial poses explicit when known)."""
+    data = {
+        "name": s.name,
+        "law": s.law,
+        "clock": s.clock,
+        "dt": s.dt,
+        "duration": s.duration,
+        "seed": s.seed,
+        "tolerance": s.tolerance,
+        "formation": {"positions": s.desired.tolist(), "edges": (s.edges + 1).tolist()},
+        "gains": {"c": s.gains.c, "k_a": s.gains.k_a, "alpha": s.gains.alpha[0]},
+        "observer": {
+            "kind": s.observer,
+            "epsilon": s.observer_epsilon,
+            "theta_d_rate": s.theta_d_rate,
+            "compass": s.compass,
+        },
+        "v0": {"profile": _profile_name(s.v0), **{f.name: getattr(s.v0, f.name) for f in fields(s.v0)}, "known_by": list(s.pinned)},
+        "initial": {"estimates": s.initial_estimates[:, 0, :].tolist()},
+    }
+    if s.initial_poses is not None:
+        data["initial"]["poses"] = s.initial_poses.tolist()
+    else:
+        data["initial"]["box"] = [list(s.initial_box[0]), list(s.initial_box[1])]
+    limits = {k: v for k, v in (("v_max", s.v_max), ("w_max", s.w_max)) if v is not None}
+    if limits:
+        data["limits"] = limits
+    if s.noise.active:
+        data["noise"] = {f.name: getattr(s.noise, f.name) for f in fields(s.noise)}
+    return data
+
+
+def _profile_name(profile) -> str:
+    return next(name for name, cls in VELOCITY_PROFILES.items() if isinstance(profile, cls))
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    return dumps_toml(scenario_to_dict(s))
+
+
+def dumps_toml(data: dict) -> str:
+    """A minimal TOML writer for scenario-shaped data (scalars, lists, one level of tables)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for key, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"\n[{key}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in table.items())
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")

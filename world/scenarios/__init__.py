@@ -1,0 +1,1 @@
+"""Built-in scenarios, loadable by name (``zflock run paper-flocking``)."""
