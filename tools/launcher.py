@@ -128,7 +128,9 @@ def launch_run(
 
 
 def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str:
-    """Wait for the world to finish and the agents to exit; '' or what went wrong."""
+    """Wait for the world to finish and the agents to exit; '' or what went wrong.
+
+    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure."""
     world_done_at = None
     while True:
         try:
@@ -150,9 +152,6 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
                 late = [c.role for c in children if c.popen.poll() is None]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
-        elif any(c.popen.poll() is not None for c in children if c is not world):
-            gone = next(c for c in children if c is not world and c.popen.poll() is not None)
-            return f"{gone.role} (pid {gone.popen.pid}) exited before the run ended"
 
 
 def _end_all(children: list[Child]) -> None:

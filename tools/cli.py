@@ -1,0 +1,164 @@
+"""``zflock``: the command line. Thin: every command calls a library function."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from world.scenario import Scenario, ScenarioError, builtin_names, load_scenario
+
+DEFAULT_SCENARIO = "paper-flocking"
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed formation control over Zenoh.")
+console = Console(highlight=False)
+err_console = Console(stderr=True, highlight=False)
+
+ScenarioArg = Annotated[
+    str, typer.Argument(help=f"built-in scenario ({', '.join(builtin_names())}) or a TOML file")
+]
+OutOpt = Annotated[Optional[Path], typer.Option("--out", "-o", help="run folder (default runs/<name>-<seed>)")]
+SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="override the scenario's seed")]
+
+
+def _load(source: str, seed: int | None) -> Scenario:
+    try:
+        scenario = load_scenario(source)
+    except ScenarioError as exc:
+        err_console.print(f"error: {exc}", markup=False)
+        raise typer.Exit(2)
+    for warning in scenario.warnings:
+        err_console.print(f"warning: {warning}", markup=False)
+    return scenario if seed is None else scenario.with_seed(seed)
+
+
+def _out(out: Path | None, scenario: Scenario, suffix: str = "") -> Path:
+    return out or Path("runs") / f"{scenario.name}-seed{scenario.seed}{suffix}"
+
+
+@app.command()
+def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
+    """Validate a scenario without running it and print what was found."""
+    s = _load(scenario, None)
+    table = Table(show_header=False, box=None)
+    table.add_row("scenario", f"{s.name} ({s.source})")
+    table.add_row("law / clock", f"{s.law} / {s.clock}")
+    table.add_row("agents n", str(s.n))
+    table.add_row("edges a", f"{s.a} (2n - 3 = {2 * s.n - 3})")
+    table.add_row("rank R(p*)", f"{s.rigidity_rank} (2n - 3 = {2 * s.n - 3}): infinitesimally rigid")
+    table.add_row("knows v0", ", ".join(map(str, s.pinned)))
+    cond = "holds" if s.gains.alpha[0] > s.gamma0 else "FAILS"
+    table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
+    table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
+    table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
+    console.print(table)
+    console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
+
+
+def _summary(metrics: dict, out: Path) -> None:
+    table = Table(title=f"{metrics.get('scenario', '')}: {out}", show_header=False, box=None)
+    rows = [
+        ("final max |e_ij| (edges)", "final_max_abs_distance_error_m", "{:.4g} m"),
+        ("final max |e_ij| (all pairs)", "final_max_abs_all_pairs_error_m", "{:.4g} m"),
+        ("final max |theta~|", "final_max_abs_heading_error_rad", "{:.4g} rad"),
+        ("final max |v^ - v0|", "final_max_observer_error_mps", "{:.4g} m/s"),
+        ("settle time", "settle_time_s", "{:.2f} s"),
+        ("ticks", "ticks", "{}"),
+        ("ticks/s (lockstep loop)", "ticks_per_s", "{:.0f}"),
+        ("wall time", "wall_s", "{:.2f} s"),
+        ("speed-up over real time", "speedup_over_realtime", "{:.2f}x"),
+    ]
+    for label, key, fmt in rows:
+        if key in metrics:
+            value = metrics[key]
+            table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
+    console.print(table)
+    if metrics.get("flipped_framework"):
+        console.print(
+            "note: every edge length is right but some non-edge distance is not: the formation converged "
+            "to a flipped (ambiguous) framework, a reflection of part of p* (minimal rigidity allows it)."
+        )
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} ticks"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    )
+
+
+@app.command()
+def run(
+    scenario: ScenarioArg = DEFAULT_SCENARIO,
+    out: OutOpt = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback."""
+    from tools.launcher import launch_run
+
+    s = _load(scenario, seed)
+    folder = _out(out, s)
+    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    with _progress() as progress:
+        task = progress.add_task(f"{s.name} ({s.n} agents + world)", total=s.ticks, info="starting")
+
+        def on_status(status: dict) -> None:
+            info = (
+                f"t={status['t']:.1f}s  max|e|={status['max_distance_error_m'] * 1000:.1f}mm  "
+                f"{status['ticks_per_s']:.0f} ticks/s"
+            )
+            progress.update(task, completed=status["tick"] + 1, info=info)
+
+        result = launch_run(s, scenario, folder, on_status=on_status)
+    if not result.ok:
+        err_console.print(f"error: run failed: {result.failure}", markup=False)
+        err_console.print(f"logs: {folder / 'logs'}", markup=False)
+        raise typer.Exit(1)
+    _summary(result.metrics, folder)
+
+
+@app.command()
+def reference(
+    scenario: ScenarioArg = DEFAULT_SCENARIO,
+    out: OutOpt = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Run a scenario in this one process with the same agent and world functions, no Zenoh."""
+    from tools.reference import run_reference
+
+    s = _load(scenario, seed)
+    folder = _out(out, s, "-reference")
+    with _progress() as progress:
+        task = progress.add_task(f"{s.name} (reference)", total=s.ticks, info="")
+        metrics, _ = run_reference(s, folder, progress=lambda tick, total: progress.update(task, completed=tick))
+    _summary(metrics, folder)
+
+
+@app.command("scenarios")
+def list_scenarios() -> None:
+    """List the built-in scenarios."""
+    for name in builtin_names():
+        console.print(name)
+
+
+def _sigterm_as_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
