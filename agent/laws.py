@@ -8,7 +8,6 @@ agent's working frame), so the laws never need to know which frame that is.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -128,18 +127,6 @@ def consensus_sum(own: np.ndarray, neighbours: np.ndarray, reference: np.ndarray
     return s
 
 
-@dataclass(frozen=True)
-class HeadingCommand:
-    """Output of the unicycle heading controller for one agent."""
-
-    v: float
-    """Translational speed, m/s."""
-    w: float
-    """Angular speed, rad/s."""
-    theta_tilde: float
-    """Heading error theta_i - theta_di in (-pi, pi], rad."""
-
-
 def heading_error(u: np.ndarray, heading: float) -> float:
     """theta~ = wrap(heading - atan2(u_y, u_x)); 0 when u = 0 (do not turn, PAPER_NOTES 5).
 
@@ -166,13 +153,14 @@ def theta_d_rate_backward(theta_tilde: float, prev_theta_tilde: float, prev_w: f
     return prev_w - wrap_angle(theta_tilde - prev_theta_tilde) / dt
 
 
-def speed_and_turn(u: np.ndarray, theta_tilde: float, theta_d_rate: float, c: float) -> HeadingCommand:
-    """v = ||u|| cos theta~, w = -c theta~ + theta_d'."""
-    return HeadingCommand(
-        v=math.hypot(u[0], u[1]) * math.cos(theta_tilde),
-        w=-c * theta_tilde + theta_d_rate,
-        theta_tilde=theta_tilde,
-    )
+def speed(u: np.ndarray, theta_tilde: float) -> float:
+    """v = ||u|| cos theta~, m/s."""
+    return math.hypot(u[0], u[1]) * math.cos(theta_tilde)
+
+
+def turn_rate(theta_tilde: float, theta_d_rate: float, c: float) -> float:
+    """w = -c theta~ + theta_d', rad/s."""
+    return -c * theta_tilde + theta_d_rate
 
 
 def clamp(value: float, limit: float | None) -> float:

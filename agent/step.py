@@ -134,7 +134,7 @@ def agent_step(
         u = laws.formation_term(p_ij, z, g.k_a) + _estimate_feedthrough(cfg, est)
 
     theta_tilde = laws.heading_error(u, heading)
-    v = laws.clamp(float(np.hypot(u[0], u[1]) * np.cos(theta_tilde)), cfg.v_max)
+    v = laws.clamp(laws.speed(u, theta_tilde), cfg.v_max)
     own_velocity = v * np.array([np.cos(heading), np.sin(heading)])
 
     if cfg.theta_d_rate == "paper":
@@ -151,7 +151,7 @@ def agent_step(
     else:
         theta_d_rate = 0.0
 
-    w = laws.clamp(-g.c * theta_tilde + theta_d_rate, cfg.w_max)
+    w = laws.clamp(laws.turn_rate(theta_tilde, theta_d_rate, g.c), cfg.w_max)
     next_est = est + cfg.dt * est_rate
     if not cfg.compass:
         # Carry frame-attached vectors into the next tick's body frame.
