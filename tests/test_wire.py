@@ -1,0 +1,77 @@
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.wire import Codec, Command, Estimate, Keys, Kind, Sensing, WireError
+
+
+@pytest.fixture
+def codec():
+    return Codec("run1", 1)
+
+
+def test_keys_are_per_run():
+    k = Keys("run1")
+    assert k.sense(3) == "zflock/run1/sense/3"
+    assert k.estimate(2) == "zflock/run1/est/2"
+    assert k.command(1) == "zflock/run1/cmd/1"
+    assert Keys.channel_of(k.estimate(2)) == "est"
+
+
+def test_sensing_round_trip_is_exact(codec):
+    s = Sensing(3, 0.03, np.array([[0.1, 1 / 3], [-2.0, 1e-300]]), np.array([math.pi, -0.5]), 0.25, np.array([[0.1, 0.2]]), None)
+    kind, sender, tick, got = codec.decode(codec.sense(s))
+    assert (kind, sender, tick) == (Kind.SENSE, 0, 3)
+    np.testing.assert_array_equal(got.rel_positions, s.rel_positions)
+    np.testing.assert_array_equal(got.rel_headings, s.rel_headings)
+    np.testing.assert_array_equal(got.references, s.references)
+    assert got.compass == 0.25 and got.reference_rate is None
+
+
+def test_estimate_and_command_round_trip(codec):
+    e = Estimate(4, 10, np.array([[0.1, -0.2]]), np.array([1 / 7, 2.0]))
+    _, sender, tick, got = codec.decode(codec.estimate(e))
+    assert (sender, tick) == (4, 10)
+    np.testing.assert_array_equal(got.estimates, e.estimates)
+    np.testing.assert_array_equal(got.velocity, e.velocity)
+    c = Command(2, 5, 0.1, -0.3, 0.01, np.array([1.0, 2.0]), np.array([[3.0, 4.0]]))
+    _, _, _, got = codec.decode(codec.command(c))
+    assert (got.v, got.w, got.theta_tilde) == (0.1, -0.3, 0.01)
+    np.testing.assert_array_equal(got.estimates, c.estimates)
+
+
+def test_control_messages(codec):
+    assert codec.decode(codec.ready(3, 1234))[::3] == (Kind.READY, 1234)
+    assert codec.decode(codec.stop(9, "end of run"))[3] == "end of run"
+    assert codec.decode(codec.hello(2))[:3] == (Kind.HELLO, 2, -1)
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"\xc1", "undecodable"),
+        (msgpack.packb({"a": 1}), "not an envelope"),
+        (msgpack.packb([2, "run1", 4, 1, 0, []]), "version"),
+        (msgpack.packb([1, "other", 4, 1, 0, []]), "run id"),
+        (msgpack.packb([1, "run1", 99, 1, 0, []]), "kind"),
+        (msgpack.packb([1, "run1", 4, -1, 0, []]), "header"),
+        (msgpack.packb([1, "run1", 4, 1, 0, [[0.1, 0.2, 0.3], [0.0, 0.0]]]), "wrong vector length"),
+        (msgpack.packb([1, "run1", 4, 1, 0, [[0.1, float("nan")], [0.0, 0.0]]]), "non-finite"),
+        (msgpack.packb([1, "run1", 4, 1, 0, [["a", 1.0], [0.0, 0.0]]]), "non-numeric"),
+        (msgpack.packb([1, "run1", 4, 1, 0, [1]]), "estimate body"),
+        (msgpack.packb([1, "run1", 2, 1, -1, ["pid"]]), "ready body"),
+        (b"\x00" * 70000, "oversized"),
+    ],
+)
+def test_bad_payloads_are_rejected_with_a_reason(codec, payload, reason):
+    with pytest.raises(WireError, match=reason):
+        codec.decode(payload)
+
+
+def test_truncated_messages_are_rejected(codec):
+    good = codec.sense(Sensing(1, 0.01, np.zeros((2, 2)), np.zeros(2)))
+    for cut in range(len(good)):
+        with pytest.raises(WireError):
+            codec.decode(good[:cut])
