@@ -77,7 +77,7 @@ def formation_term_rate(
     return -k_a * (z @ rel_vel + 2.0 * (along @ p_ij))
 
 
-def create_observer_direction(kind: str, epsilon: float = 1e-3) -> Callable[[np.ndarray], np.ndarray]:
+def create_observer_direction(kind: str, epsilon: float = 1e-2) -> Callable[[np.ndarray], np.ndarray]:
     """Return the discontinuous map sigma of the variable-structure observer.
 
     The observer is x_hat' = -alpha * sigma(s), s the consensus-plus-pinning sum.

@@ -320,7 +320,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
 
     obs = top.table("observer", required=False)
     observer = obs.string("kind", "sign", OBSERVER_KINDS)
-    epsilon = obs.number("epsilon", 1e-3, positive=True)
+    epsilon = obs.number("epsilon", 1e-2, positive=True)
     theta_d_rate = obs.string("theta_d_rate", "paper", THETA_D_RATE_MODES)
     compass = obs.boolean("compass", observer == "sign")
     obs.reject_unknown()
@@ -328,6 +328,13 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         raise obs.fail(
             "compass", "observer 'sign' needs compass = true: componentwise sgn is not rotation-equivariant, "
             "so all agents must share one frame (use 'unit' or 'boundary' without a compass)"
+        )
+
+    max_degree = int(np.bincount(edges.ravel(), minlength=n).max())
+    if observer == "boundary" and gains.alpha[0] * dt * (max_degree + 1) >= epsilon:
+        warnings.append(
+            f"{source}: observer.epsilon: {epsilon:g} is not wider than one Euler step of the observer "
+            f"(alpha dt (degree + 1) = {gains.alpha[0] * dt * (max_degree + 1):g}): it will chatter like 'unit'"
         )
 
     v0_t = top.table("v0")
