@@ -361,7 +361,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         b = initial.matrix("box", 2, rows=2)
         if not (b[0, 0] < b[0, 1] and b[1, 0] < b[1, 1]):
             raise initial.fail("box", f"expected [[xmin, xmax], [ymin, ymax]] with min < max, got {b.tolist()}")
-        box = ((b[0, 0], b[0, 1]), (b[1, 0], b[1, 1]))
+        box = ((float(b[0, 0]), float(b[0, 1])), (float(b[1, 0]), float(b[1, 1])))
     estimates = np.zeros((n, 1, 2))
     if initial.has("estimates"):
         estimates = initial.matrix("estimates", 2, rows=n).reshape(n, 1, 2)
@@ -560,7 +560,7 @@ def _toml_value(v) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        return repr(v)
+        return repr(float(v))
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):

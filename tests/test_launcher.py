@@ -1,0 +1,125 @@
+"""Real processes, real Zenoh sessions on loopback."""
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from tests.conftest import project_processes, shortened
+from tools.launcher import launch_run
+from tools.reference import run_reference
+from world.scenario import load_scenario, parse_scenario, scenario_to_toml
+
+EXACT = ("poses", "inputs", "heading_errors", "estimates", "distance_errors", "observer_errors")
+
+
+def assert_same_series(a_dir, b_dir):
+    a, b = np.load(a_dir / "series.npz"), np.load(b_dir / "series.npz")
+    for key in EXACT:
+        assert np.array_equal(a[key], b[key]), f"{key} differs"
+
+
+def run_both(scenario, tmp_path, source=None):
+    if source is None:
+        source = tmp_path / "scenario_in.toml"
+        source.write_text(scenario_to_toml(scenario))
+    dist = launch_run(scenario, str(source), tmp_path / "dist")
+    assert dist.ok, dist.failure
+    run_reference(scenario, tmp_path / "ref")
+    return dist
+
+
+def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):
+    dist = run_both(paper, tmp_path, source="paper-flocking")
+    assert_same_series(tmp_path / "dist", tmp_path / "ref")
+    m = json.loads((tmp_path / "dist" / "metrics.json").read_text())
+    assert m["ticks"] == paper.ticks and m["status"] == "ok"
+    roles = {p["role"] for p in m["processes"]}
+    assert roles == {"launcher", "world"} | {f"agent {i}" for i in range(1, 6)}
+    assert len({p["pid"] for p in m["processes"]}) == 7
+    assert all(p["exit_code"] == 0 for p in m["processes"])
+    # locality: each agent received exactly its own sensing key and its neighbours' estimates
+    prefix = f"zflock/{m['run_id']}"
+    for i in range(1, paper.n + 1):
+        summary = json.loads((tmp_path / "dist" / "logs" / f"agent_{i}.out").read_text())
+        wanted = {f"{prefix}/sense/{i}"} | {f"{prefix}/est/{j + 1}" for j in paper.neighbours(i - 1)}
+        assert set(summary["keys_received"]) == wanted
+        assert summary["ticks"] == paper.ticks and summary["rejected"] == {}
+    for name in ("scenario.toml", "run.json", "log.msgpack", "series.npz", "metrics.json"):
+        assert (tmp_path / "dist" / name).stat().st_size > 0
+
+
+EIGHT = """
+name = "eight"
+dt = 0.01
+duration = 8.0
+seed = 4
+[formation]
+positions = [[0.0, 0.0], [0.3, 0.0], [0.15, 0.25], [0.45, 0.25], [0.0, 0.45], [0.3, 0.5], [0.6, 0.05], [0.55, 0.55]]
+edges = [[1, 2], [1, 3], [2, 3], [2, 4], [3, 4], [3, 5], [1, 5], [4, 6], [5, 6], [2, 7], [4, 7], [6, 8], [4, 8]]
+[gains]
+c = 10.0
+k_a = 6.0
+alpha = 0.05
+[observer]
+kind = "unit"
+compass = false
+theta_d_rate = "backward"
+[v0]
+profile = "constant"
+vx = 0.02
+vy = -0.01
+known_by = [2, 7]
+[initial]
+box = [[-0.5, 1.0], [-0.5, 1.0]]
+"""
+
+
+def test_eight_agents_two_v0_agents_equal_reference(tmp_path):
+    scenario = parse_scenario(EIGHT, "eight.toml")
+    assert (scenario.n, scenario.a, scenario.pinned) == (8, 13, (2, 7))
+    run_both(scenario, tmp_path)
+    assert_same_series(tmp_path / "dist", tmp_path / "ref")
+
+
+def test_a_killed_agent_fails_the_run_and_nothing_is_left(paper, tmp_path):
+    scenario = shortened(paper, 30.0)
+    killed = []
+
+    def on_status(status):
+        if status["tick"] > 50 and not killed:
+            victim = next(p for p in project_processes() if "agent_3.json" in p)
+            pid = int(victim.split(":")[0])
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    source = tmp_path / "s.toml"
+    source.write_text(scenario_to_toml(scenario))
+    result = launch_run(scenario, str(source), tmp_path / "run", on_status=on_status)
+    assert killed, "the run ended before the test could kill an agent"
+    assert not result.ok
+    assert "agent 3" in result.failure
+    assert project_processes() == []
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "failed" and "agent 3" in m["failure"]
+
+
+def test_bad_agent_config_is_reported(paper, tmp_path, monkeypatch):
+    """A child that cannot start is named, with its own error line."""
+    from agent.config import AgentConfig
+
+    real_save = AgentConfig.save
+
+    def save(self, path):
+        real_save(self, path)
+        if self.agent_id == 2:
+            path.write_text("{not json")
+
+    monkeypatch.setattr(AgentConfig, "save", save)
+    result = launch_run(shortened(paper, 1.0), "paper-flocking", tmp_path / "run")
+    assert not result.ok
+    assert result.failure.startswith("agent 2 (pid")
+    assert "cannot load config" in result.failure
+    assert project_processes() == []
