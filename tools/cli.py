@@ -18,7 +18,6 @@ DEFAULT_SCENARIO = "paper-flocking"
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed formation control over Zenoh.")
 console = Console(highlight=False)
-err_console = Console(stderr=True, highlight=False)
 
 ScenarioArg = Annotated[
     str, typer.Argument(help=f"built-in scenario ({', '.join(builtin_names())}) or a TOML file")
@@ -31,10 +30,10 @@ def _load(source: str, seed: int | None) -> Scenario:
     try:
         scenario = load_scenario(source)
     except ScenarioError as exc:
-        err_console.print(f"error: {exc}", markup=False)
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     for warning in scenario.warnings:
-        err_console.print(f"warning: {warning}", markup=False)
+        typer.echo(f"warning: {warning}", err=True)
     return scenario if seed is None else scenario.with_seed(seed)
 
 
@@ -122,8 +121,8 @@ def run(
 
         result = launch_run(s, scenario, folder, on_status=on_status)
     if not result.ok:
-        err_console.print(f"error: run failed: {result.failure}", markup=False)
-        err_console.print(f"logs: {folder / 'logs'}", markup=False)
+        typer.echo(f"error: run failed: {result.failure}", err=True)
+        typer.echo(f"logs: {folder / 'logs'}", err=True)
         raise typer.Exit(1)
     _summary(result.metrics, folder)
 

@@ -1,0 +1,94 @@
+"""The CLI, in-process with CliRunner and as real subprocesses."""
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from tests.conftest import project_processes
+from tools.cli import app
+
+runner = CliRunner()
+ZFLOCK = shutil.which("zflock", path=str(Path(sys.executable).parent)) or "zflock"
+
+SHORT = Path(__file__).with_name("short.toml")
+
+
+def test_check_prints_the_facts():
+    result = runner.invoke(app, ["check", "paper-flocking"])
+    assert result.exit_code == 0, result.output
+    assert "rank R(p*)" in result.output and "7 (2n - 3 = 7)" in result.output
+    assert "0.0135 m/s^2 vs alpha = 0.05: alpha > gamma0 holds" in result.output
+
+
+def test_check_rejects_with_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SHORT.read_text().replace("known_by = [1]", "known_by = [9]"))
+    result = runner.invoke(app, ["check", str(bad)])
+    assert result.exit_code == 2
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert lines == [f"error: {bad}: v0.known_by: agent id 9 out of range 1..5"]
+
+
+def test_run_rejects_bad_scenario_before_starting_anything(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SHORT.read_text().replace("alpha = 0.05", "alpha = -1.0"))
+    result = runner.invoke(app, ["run", str(bad), "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2
+    assert "gains.alpha: must be > 0" in result.output
+    assert not (tmp_path / "run").exists()
+
+
+def test_real_subprocess_run_and_reference(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([ZFLOCK, "run", str(SHORT), "--out", str(out), "--seed", "3"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "speed-up over real time" in proc.stdout and "final max |e_ij| (edges)" in proc.stdout
+    ref = tmp_path / "ref"
+    proc = subprocess.run([ZFLOCK, "reference", str(SHORT), "--out", str(ref), "--seed", "3"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    a, b = json.loads((out / "metrics.json").read_text()), json.loads((ref / "metrics.json").read_text())
+    assert a["final_max_abs_distance_error_m"] == b["final_max_abs_distance_error_m"]
+
+
+def children_of(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                words = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"--parent-pid" in words and words[words.index(b"--parent-pid") + 1] == str(pid).encode():
+                found.append(int(entry.name))
+    return found
+
+
+def test_ctrl_c_ends_every_process(tmp_path):
+    long_run = tmp_path / "long.toml"
+    long_run.write_text(SHORT.read_text().replace("duration = 2.0", "duration = 600.0"))
+    proc = subprocess.Popen([ZFLOCK, "run", str(long_run), "--out", str(tmp_path / "run")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # wait (bounded) until the world and all five agents exist, then interrupt
+        deadline = time.monotonic() + 60
+        while len(children_of(proc.pid)) < 6:
+            assert time.monotonic() < deadline, "the run never started its processes"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        kids = children_of(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1
+    assert "interrupted" in err
+    for pid in kids:
+        assert not Path(f"/proc/{pid}/cmdline").exists() or not Path(f"/proc/{pid}/cmdline").read_bytes()
+    assert project_processes() == []
