@@ -9,6 +9,7 @@ import sys
 import zenoh
 
 from agent.config import AgentConfig
+from agent.faults import FaultPlanError, Faults, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
 from agent.process import AgentError, run_agent
 from agent.transport import ZenohTransport, zenoh_config
@@ -22,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", default="peer", choices=["peer", "client"])
     parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
+    parser.add_argument("--faults", default=None, help="the run's fault plan TOML (with its seed)")
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
@@ -30,10 +32,21 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"agent: {args.config}: cannot load config: {exc}", file=sys.stderr)
         return 2
+    faults = None
+    if args.faults is not None:
+        try:
+            plan = load_fault_plan(args.faults)
+        except FaultPlanError as exc:
+            print(f"agent {cfg.agent_id}: {exc}", file=sys.stderr)
+            return 2
+        if plan.seed is None:
+            print(f"agent {cfg.agent_id}: {args.faults}: faults.seed: missing (the launcher writes it)", file=sys.stderr)
+            return 2
+        faults = Faults(plan, cfg.dt, plan.seed)
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:
-            report = run_agent(cfg, transport)
+            report = run_agent(cfg, transport, faults=faults)
     except AgentError as exc:
         print(str(exc), file=sys.stderr)
         return 1

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.config import AgentConfig
+from agent.faults import Faults
+from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
@@ -49,8 +51,13 @@ def run_agent(
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
+    faults: Faults | None = None,
 ) -> AgentReport:
-    """Run one agent until the world says STOP. Raises AgentError on failure."""
+    """Run one agent until the world says STOP. Raises AgentError on failure.
+
+    ``faults`` is the run's fault plan (default none): it decides which of the received
+    messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
+    messages it uses, so the run stays deterministic."""
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     report = AgentReport(cfg.agent_id)
@@ -72,8 +79,9 @@ def run_agent(
     send_command = transport.publisher(keys.command(me))
     transport.declare_token(keys.alive_agent(me))
 
-    # estimates[j][tick] -> Estimate; only ticks not yet used are kept
+    # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
     estimates: dict[int, dict] = {j: {} for j in neighbours}
+    oldest_useful = {j: 0 for j in neighbours}
     world_seen = False
 
     def receive(timeout: float):
@@ -101,7 +109,7 @@ def run_agent(
             report.rejected["sender"] += 1
             return None
         if kind is Kind.ESTIMATE:
-            if tick >= report.ticks:
+            if tick >= oldest_useful[source]:
                 estimates[source][tick] = body
             return None
         if kind is Kind.STOP:
@@ -151,33 +159,40 @@ def run_agent(
             send_command(ready)
 
     # --- lockstep -------------------------------------------------------------------
+    faults = faults or Faults(None, cfg.dt, 0)
+    inbox_view = AgentInbox(cfg, faults)
     state = initial_state(cfg, first)
-    send_estimate(codec.estimate(outgoing_estimate(cfg, state, 0)))
-    sensing = first
+    estimate = outgoing_estimate(cfg, state, 0)
+    command = None
+    send_estimate(codec.estimate(estimate))
+    sensings = {0: first}  # tick -> Sensing, from the one last used on
+    tick = 0
     while True:
-        tick = sensing.tick
-        while not all(tick in estimates[j] for j in neighbours):
+        use = inbox_view.at(tick)
+        needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
+        while not all(seq in estimates[j] for j, seq in needed.items()):
             try:
                 receive(silence_timeout_s)
             except _Silence:
-                waiting = [j for j in neighbours if tick not in estimates[j]]
+                waiting = [j for j, seq in needed.items() if seq not in estimates[j]]
                 raise AgentError(f"agent {me}: no estimate for tick {tick} from neighbours {waiting}") from None
             if report.stop_reason:
                 return report
-        msgs = [estimates[j].pop(tick) for j in neighbours]
-        result = agent_step(
-            cfg,
-            state,
-            sensing,
-            np.stack([m.estimates for m in msgs]),
-            np.stack([m.velocity for m in msgs]),
-        )
-        send_estimate(codec.estimate(result.estimate))
-        send_command(codec.command(result.command))
-        state = result.state
+        if use.frozen:
+            estimate, command = frozen_beat(cfg, estimate, command, tick)
+        else:
+            held = [estimates[j][seq] if seq is not None else None for j, seq in zip(neighbours, use.estimates)]
+            sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
+            result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+            state, estimate, command = result.state, result.estimate, result.command
+        send_estimate(codec.estimate(estimate))
+        send_command(codec.command(command))
         report.ticks = tick + 1
-        sensing = None
-        while sensing is None:
+        for j, seq in needed.items():
+            oldest_useful[j] = seq
+            estimates[j] = {t: m for t, m in estimates[j].items() if t >= seq}
+        sensings = {t: m for t, m in sensings.items() if t >= use.sense}
+        while tick + 1 not in sensings:
             try:
                 msg = receive(silence_timeout_s)
             except _Silence:
@@ -187,6 +202,6 @@ def run_agent(
             if msg is None:
                 continue
             _, kind, msg_tick, body = msg
-            if kind is Kind.SENSE and msg_tick == tick + 1:
-                sensing = body
-
+            if kind is Kind.SENSE and msg_tick > tick:
+                sensings[msg_tick] = body
+        tick += 1

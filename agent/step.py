@@ -91,6 +91,7 @@ def agent_step(
     sensing: Sensing,
     neighbour_estimates: np.ndarray,
     neighbour_velocities: np.ndarray,
+    observed: np.ndarray | None = None,
 ) -> StepResult:
     """Compute one tick.
 
@@ -105,6 +106,9 @@ def agent_step(
         Neighbours' observer states for this tick, each in its sender's frame.
     neighbour_velocities : (m, 2)
         Neighbours' velocities of the previous tick, each in its sender's frame, m/s.
+    observed : (m,) bool, optional
+        Neighbours whose estimates enter the observer sum (default: all); the others'
+        rows of ``neighbour_estimates`` are ignored (nothing fresh was delivered).
 
     Returns
     -------
@@ -117,6 +121,8 @@ def agent_step(
     p_ij = -_working_vectors(cfg, sensing, sensing.rel_positions)
     z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances))
     nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
+    if observed is not None:
+        nbr_est = nbr_est[observed]
     nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
     refs = None if sensing.references is None else _working_vectors(cfg, sensing, sensing.references)
     sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)

@@ -23,6 +23,7 @@ from typing import Callable
 
 import zenoh
 
+from agent.faults import plan_to_toml
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
 from world.scenario import Scenario
@@ -104,17 +105,25 @@ def launch_run(
 
     failure = ""
     statuses: queue.SimpleQueue = queue.SimpleQueue()
+    # The plan goes to every process with its seed made explicit (agents do not know the
+    # scenario's seed); the world gets it too, so a --faults plan replaces the scenario's.
+    fault_args = []
+    if scenario.faults is not None:
+        plan_path = out / "faults.toml"
+        plan_path.write_text(plan_to_toml(scenario.faults.with_seed(scenario.seed)))
+        fault_args = ["--faults", str(plan_path)]
+    (out / "connect.json").write_text(json.dumps({"run_id": run_id, "connect": [world_ep]}))
     try:
         world = spawn(
             "world",
             ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
-             "--run-id", run_id, "--listen", world_ep],
+             "--run-id", run_id, "--listen", world_ep, *fault_args],
         )
         for i in range(1, scenario.n + 1):
             cfg_path = out / "agents" / f"agent_{i}.json"
             scenario.agent_config(i, run_id).save(cfg_path)
             spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), "--connect", world_ep,
-                                 "--listen", "tcp/127.0.0.1:0"])
+                                 "--listen", "tcp/127.0.0.1:0", *fault_args])
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, 1)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))

@@ -2,7 +2,8 @@
 
 It follows the lockstep contract of DESIGN.md exactly: at tick k every agent uses its
 neighbours' estimate messages for tick k (sent at tick k - 1, or the initial round at
-tick 0), so a distributed lockstep run must equal it bit for bit.
+tick 0), so a distributed lockstep run must equal it bit for bit. Under a fault plan every
+process uses what :mod:`agent.inbox` says it has received, here as there.
 """
 
 from __future__ import annotations
@@ -11,50 +12,65 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
+from agent.faults import Faults, fault_ledger, run_links
+from agent.inbox import AgentInbox, CommandInbox, applied_commands, frozen_beat, neighbour_arrays, sensing_for
 from agent.step import agent_step, initial_state, outgoing_estimate
 from world.model import WorldModel
 from world.record import Recorder, prepare_run_folder, write_results
 from world.scenario import Scenario
 
 
-def run_reference(scenario: Scenario, out: Path | None, run_id: str = "reference", progress=None) -> tuple[dict, Recorder]:
+def run_reference(
+    scenario: Scenario,
+    out: Path | None,
+    run_id: str = "reference",
+    progress=None,
+    faults: Faults | None = None,
+) -> tuple[dict, Recorder]:
     """Run ``scenario`` in this process; write the run folder when ``out`` is given.
 
-    ``progress`` is called as ``progress(tick, ticks)`` now and then, if given.
+    ``progress`` is called as ``progress(tick, ticks)`` now and then, if given. ``faults``
+    replaces the scenario's own fault plan (e.g. one with live changes to replay).
     """
     start = time.perf_counter()
     if out is not None:
         scenario = prepare_run_folder(out, scenario, run_id, "reference")
     world = WorldModel(scenario)
     recorder = Recorder(world, out)
+    faults = faults or Faults(scenario.faults, scenario.dt, scenario.seed)
     configs = [scenario.agent_config(i + 1, run_id) for i in range(scenario.n)]
-    neighbours = [np.array(c.neighbours) - 1 for c in configs]
+    inboxes = [AgentInbox(c, faults) for c in configs]
+    command_inbox = CommandInbox(scenario.n, faults)
+    # what each agent has sent and sensed, and the world has received, by tick
+    sent: list[dict] = [{} for _ in configs]
+    sensed: list[dict] = [{} for _ in configs]
+    commands_in: list[dict] = [{} for _ in configs]
+    last_command = [None] * scenario.n
     states = None
-    messages = None
     try:
         for tick in range(scenario.ticks):
             sensings = world.sense_all(tick)
             if states is None:
                 states = [initial_state(c, s) for c, s in zip(configs, sensings)]
-                messages = [outgoing_estimate(c, st, 0) for c, st in zip(configs, states)]
-            results = []
+                for i, (c, st) in enumerate(zip(configs, states)):
+                    sent[i][0] = outgoing_estimate(c, st, 0)
+            commands = []
             for i, cfg in enumerate(configs):
-                nbr = [messages[j] for j in neighbours[i]]
-                results.append(
-                    agent_step(
-                        cfg,
-                        states[i],
-                        sensings[i],
-                        np.stack([m.estimates for m in nbr]),
-                        np.stack([m.velocity for m in nbr]),
-                    )
-                )
-            states = [r.state for r in results]
-            messages = [r.estimate for r in results]
-            commands = [r.command for r in results]
-            inputs = world.inputs_of(commands)
+                sensed[i][tick] = sensings[i]
+                use = inboxes[i].at(tick)
+                if use.frozen:
+                    estimate, command = frozen_beat(cfg, sent[i][tick], last_command[i], tick)
+                else:
+                    held = [None if seq is None else sent[j - 1][seq] for j, seq in zip(cfg.neighbours, use.estimates)]
+                    sensing = sensing_for(sensed[i][use.sense], tick, scenario.dt)
+                    result = agent_step(cfg, states[i], sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+                    states[i], estimate, command = result.state, result.estimate, result.command
+                    last_command[i] = command
+                sent[i][tick + 1] = estimate
+                commands_in[i][tick] = command
+                commands.append(command)
+            applied = applied_commands(commands, command_inbox.at(tick), commands_in)
+            inputs = world.inputs_of(applied)
             recorder.record(tick, commands, inputs)
             world.advance(inputs)
             if progress is not None and tick % 100 == 0:
@@ -68,4 +84,6 @@ def run_reference(scenario: Scenario, out: Path | None, run_id: str = "reference
         "speedup_over_realtime": scenario.duration / wall,
         "processes": [{"role": "reference", "pid": os.getpid(), "exit_code": 0}],
     }
+    if faults.active:
+        extra["faults"] = fault_ledger(faults, run_links(scenario.n, scenario.edges), scenario.ticks)
     return write_results(out, scenario, recorder, extra), recorder

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import zenoh
 
+from agent.faults import FaultPlanError, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
 from agent.transport import ZenohTransport, zenoh_config
 from world.process import WorldError, run_world
@@ -18,6 +19,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m world", description=__doc__)
     parser.add_argument("--scenario", required=True, help="built-in name or TOML file")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--faults", default=None, help="fault plan TOML (replaces the scenario's own)")
     parser.add_argument("--out", required=True, help="run folder")
     parser.add_argument("--run-id", required=True)
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
@@ -35,6 +37,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
+    if args.faults is not None:
+        try:
+            scenario = scenario.with_faults(load_fault_plan(args.faults, scenario.n))
+        except FaultPlanError as exc:
+            print(str(exc), file=sys.stderr)
+            return 2
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.faults import Faults, fault_ledger, run_links
+from agent.inbox import CommandInbox, applied_commands
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -43,6 +45,7 @@ def run_world(
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
+    stop_grace_s: float = 5.0,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
     keys = Keys(run_id)
@@ -52,6 +55,8 @@ def run_world(
         scenario = prepare_run_folder(out, scenario, run_id, scenario.clock)
     world = WorldModel(scenario)
     recorder = Recorder(world, out)
+    faults = Faults(scenario.faults, scenario.dt, scenario.seed)
+    command_inbox = CommandInbox(n, faults)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     rejected: Counter = Counter()
     agent_ids = range(1, n + 1)
@@ -118,24 +123,27 @@ def run_world(
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
         last_status = loop_start
-        commands: dict[int, object] = {}
+        # commands[i - 1][tick]: agent i's commands from the one applied last on
+        commands: list[dict[int, object]] = [{} for _ in agent_ids]
         for tick in range(scenario.ticks):
             for i, sensing in zip(agent_ids, world.sense_all(tick)):
                 send_sense[i](codec.sense(sensing))
-            while len(commands) < n:
+            while not all(tick in c for c in commands):
                 try:
                     msg = receive(silence_timeout_s)
                 except _Silence:
-                    missing = [i for i in agent_ids if i not in commands]
+                    missing = [i for i in agent_ids if tick not in commands[i - 1]]
                     raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
                 if msg is None:
                     continue
                 kind, sender, msg_tick, body = msg
                 if kind is Kind.COMMAND and msg_tick == tick:
-                    commands[sender] = body
-            ordered = [commands[i] for i in agent_ids]
-            commands = {}
-            inputs = world.inputs_of(ordered)
+                    commands[sender - 1][tick] = body
+            ordered = [c[tick] for c in commands]
+            use = command_inbox.at(tick)
+            inputs = world.inputs_of(applied_commands(ordered, use, commands))
+            for i, seq in enumerate(use):
+                commands[i] = {t: c for t, c in commands[i].items() if seq is None or t >= seq}
             recorder.record(tick, ordered, inputs)
             world.advance(inputs)
             now = time.perf_counter()
@@ -150,6 +158,7 @@ def run_world(
         for i in agent_ids:
             send_sense[i](codec.stop(tick, reason))
         recorder.close()
+        _await_exits(inbox, alive, stop_grace_s)
 
     if failure is not None:
         if recorder.count > 0:
@@ -167,7 +176,23 @@ def run_world(
         "processes": [{"role": "world", "pid": os.getpid()}]
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }
+    if faults.active:
+        extra["faults"] = fault_ledger(faults, run_links(n, scenario.edges), scenario.ticks)
     return write_results(out, scenario, recorder, extra)
+
+
+def _await_exits(inbox: queue.SimpleQueue, alive: set[int], grace_s: float) -> None:
+    """Keep the world's liveliness token until every agent that heard STOP has left (at
+    most ``grace_s``): an agent that saw the token drop before STOP would report the world
+    as lost, since Zenoh does not order liveliness against data."""
+    deadline = time.monotonic() + grace_s
+    while alive and time.monotonic() < deadline:
+        try:
+            source, payload = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            return
+        if source == TOKEN and not payload[1]:
+            alive.discard(int(payload[0].rsplit("/", 1)[1]))
 
 
 def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.config import AgentConfig, Gains
+from agent.faults import FaultPlan, FaultPlanError, parse_fault_table, plan_to_toml
 from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
 from world.sensing import NoiseModel
 from world.signals import VELOCITY_PROFILES
@@ -69,6 +70,7 @@ class Scenario:
     noise: NoiseModel
     rigidity_rank: int
     warnings: tuple[str, ...] = field(default=())
+    faults: FaultPlan | None = None
 
     @property
     def n(self) -> int:
@@ -104,6 +106,9 @@ class Scenario:
 
     def with_seed(self, seed: int) -> "Scenario":
         return _replace(self, seed=int(seed))
+
+    def with_faults(self, plan: FaultPlan | None) -> "Scenario":
+        return _replace(self, faults=plan)
 
     def resolved_initial_poses(self) -> np.ndarray:
         """Initial poses (n, 3): the explicit ones, or drawn from the box with the seed."""
@@ -379,6 +384,12 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         heading_std=noise_t.number("heading_std", 0.0, nonnegative=True),
     )
     noise_t.reject_unknown()
+    faults = None
+    if top.has("faults"):
+        try:
+            faults = parse_fault_table(top.table("faults").data, source, n, Path(source).parent)
+        except FaultPlanError as exc:
+            raise ScenarioError(str(exc)) from None
     top.reject_unknown()
 
     return Scenario(
@@ -407,6 +418,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         noise=noise,
         rigidity_rank=rank,
         warnings=tuple(warnings),
+        faults=faults,
     )
 
 
@@ -541,7 +553,8 @@ def _profile_name(profile) -> str:
 
 
 def scenario_to_toml(s: Scenario) -> str:
-    return dumps_toml(scenario_to_dict(s))
+    text = dumps_toml(scenario_to_dict(s))
+    return text if s.faults is None else text + "\n" + plan_to_toml(s.faults)
 
 
 def dumps_toml(data: dict) -> str:

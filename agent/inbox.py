@@ -1,0 +1,133 @@
+"""The receiver's side of the fault plan in lockstep: which message each process uses.
+
+In lockstep every message is physically sent and received (the lockstep beat needs the
+world's sensing and every agent's command of each tick); the fault plan decides which of
+them the receiver may *use*. For each link the receiver uses the newest message delivered so
+far (hold-last, :class:`agent.faults.HoldLast`) and knows its age; because every fate is
+computable, it knows exactly which physical messages it must wait for, so a run under faults
+is as deterministic as one without. The agent process, the world process and the in-process
+reference all decide through this module, which is what keeps them bit for bit equal.
+
+Decisions, per channel:
+
+* ``est``: a neighbour with nothing delivered yet, or (``staleness = "max_age"``) whose
+  newest estimate is older than the maximum age, is left out of the observer sum; its
+  held velocity (zero before its first delivery) still enters the theta_d rate term.
+* ``sense``: the agent computes with its newest delivered sensing as if it were current
+  (stale relative positions, headings and v0); the first sensing is never impaired.
+* ``cmd``: the world applies each agent's newest delivered command; before the first one
+  it applies (v, w) = (0, 0). A dropped command therefore means the robot keeps its last
+  inputs (no watchdog in simulation).
+* freeze: a frozen agent does not compute; it sends its last command and estimate again as
+  the lockstep beat, and the plan drops them (it neither sends nor receives).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent.config import AgentConfig
+from agent.faults import WORLD, Faults, HoldLast
+from agent.wire import Command, Estimate, Sensing
+
+
+@dataclass(frozen=True)
+class TickInputs:
+    """What agent i uses at one tick.
+
+    Attributes
+    ----------
+    sense : int
+        Tick of the sensing it uses.
+    estimates : tuple of (int or None)
+        Per neighbour (config order), the tick of the estimate it uses; None: nothing yet.
+    ages : (m,) int
+        ``tick - estimates[j]`` (-1 where nothing was delivered yet), ticks.
+    observed : (m,) bool or None
+        Neighbours in the observer sum; None means all of them.
+    frozen : bool
+    """
+
+    sense: int
+    estimates: tuple[int | None, ...]
+    ages: np.ndarray
+    observed: np.ndarray | None
+    frozen: bool
+
+
+class AgentInbox:
+    """The fault plan as agent ``cfg.agent_id`` receives it; ask tick by tick, in order."""
+
+    def __init__(self, cfg: AgentConfig, faults: Faults):
+        self.cfg = cfg
+        self.faults = faults
+        self._sense = HoldLast(faults.link("sense", WORLD, cfg.agent_id))
+        self._est = [HoldLast(faults.link("est", j, cfg.agent_id)) for j in cfg.neighbours]
+
+    def at(self, tick: int) -> TickInputs:
+        seqs = tuple(h.at(tick) for h in self._est)
+        ages = np.array([-1 if s is None else tick - s for s in seqs], dtype=int)
+        max_age = self.faults.max_age_ticks(tick)
+        fresh = (ages >= 0) if max_age is None else (ages >= 0) & (ages <= max_age)
+        return TickInputs(
+            sense=self._sense.at(tick),
+            estimates=seqs,
+            ages=ages,
+            observed=None if fresh.all() else fresh,
+            frozen=self.faults.frozen(self.cfg.agent_id, tick),
+        )
+
+
+def neighbour_arrays(cfg: AgentConfig, messages: list[Estimate | None]) -> tuple[np.ndarray, np.ndarray]:
+    """``(estimates (m, K, 2), velocities (m, 2))`` of the held neighbour messages; zeros
+    where nothing was delivered yet (those rows are outside the observer sum)."""
+    k = cfg.n_estimates
+    est = np.stack([np.zeros((k, 2)) if m is None else m.estimates for m in messages])
+    vel = np.stack([np.zeros(2) if m is None else m.velocity for m in messages])
+    return est, vel
+
+
+def sensing_for(sensing: Sensing, tick: int, dt: float) -> Sensing:
+    """A held sensing used at ``tick`` (its measurements unchanged)."""
+    return sensing if sensing.tick == tick else replace(sensing, tick=tick, t=tick * dt)
+
+
+def frozen_beat(
+    cfg: AgentConfig, estimate: Estimate, command: Command | None, tick: int
+) -> tuple[Estimate, Command]:
+    """What a frozen agent sends at ``tick``: its last estimate and command again (the
+    plan drops both), or a still command if it never computed one."""
+    est = replace(estimate, tick=tick + 1)
+    if command is None:
+        return est, still_command(cfg.agent_id, tick, estimate.estimates)
+    return est, replace(command, tick=tick)
+
+
+def still_command(sender: int, tick: int, estimates: np.ndarray) -> Command:
+    """(v, w) = (0, 0): what the world applies before an agent's first delivered command."""
+    return Command(sender=sender, tick=tick, v=0.0, w=0.0, theta_tilde=0.0, u=np.zeros(2), estimates=estimates)
+
+
+class CommandInbox:
+    """The fault plan as the world receives commands: per agent, the tick of the command
+    to apply (None before the first delivered one)."""
+
+    def __init__(self, n: int, faults: Faults):
+        self._cmd = [HoldLast(faults.link("cmd", i, WORLD)) for i in range(1, n + 1)]
+
+    def at(self, tick: int) -> list[int | None]:
+        return [h.at(tick) for h in self._cmd]
+
+
+def applied_commands(actual: list[Command], seqs: list[int | None], held: list[dict[int, Command]]) -> list[Command]:
+    """The commands the world applies at one tick: per agent the held one of tick
+    ``seqs[i]`` from ``held[i]`` (tick -> Command), or a still command."""
+    out = []
+    for cmd, seq, store in zip(actual, seqs, held):
+        if seq is None:
+            out.append(still_command(cmd.sender, cmd.tick, cmd.estimates))
+        else:
+            out.append(store[seq])
+    return out
