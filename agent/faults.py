@@ -969,7 +969,8 @@ def _delay_model(r: _Reader, base: Path | None):
             raise r.fail("path", f"expected a file name, got {path!r}")
         file = Path(path) if base is None or Path(path).is_absolute() else base / path
         try:
-            samples = [float(x) for x in file.read_text().split() if not x.startswith("#")]
+            lines = (line.split("#", 1)[0].strip() for line in file.read_text().splitlines())
+            samples = [float(x) for x in lines if x]
         except (OSError, ValueError) as exc:
             raise r.fail("path", f"cannot read delays (one number of seconds per line): {exc}") from None
         if not samples or any(not math.isfinite(x) or x < 0 for x in samples):

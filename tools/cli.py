@@ -24,12 +24,19 @@ ScenarioArg = Annotated[
 ]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", "-o", help="run folder (default runs/<name>-<seed>)")]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="override the scenario's seed")]
+FaultsOpt = Annotated[
+    Optional[Path], typer.Option("--faults", help="fault plan TOML ([faults] table); replaces the scenario's")
+]
 
 
-def _load(source: str, seed: int | None) -> Scenario:
+def _load(source: str, seed: int | None, faults: Path | None = None) -> Scenario:
+    from agent.faults import FaultPlanError, load_fault_plan
+
     try:
         scenario = load_scenario(source)
-    except ScenarioError as exc:
+        if faults is not None:
+            scenario = scenario.with_faults(load_fault_plan(faults, scenario.n))
+    except (ScenarioError, FaultPlanError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     for warning in scenario.warnings:
@@ -78,11 +85,25 @@ def _summary(metrics: dict, out: Path) -> None:
             value = metrics[key]
             table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
     console.print(table)
+    if "faults" in metrics:
+        _fault_summary(metrics["faults"])
     if metrics.get("flipped_framework"):
         console.print(
             "note: every edge length is right but some non-edge distance is not: the formation converged "
             "to a flipped (ambiguous) framework, a reflection of part of p* (minimal rigidity allows it)."
         )
+
+
+def _fault_summary(ledger: dict) -> None:
+    table = Table(title=f"faults (seed {ledger['seed']}, staleness {ledger['staleness']})", box=None)
+    for col in ("channel", "sent", "delivered", "dropped", "duplicated", "loss"):
+        table.add_column(col, justify="left" if col == "channel" else "right")
+    for channel, tot in ledger["totals"].items():
+        loss = tot["dropped"] / tot["sent"] if tot["sent"] else 0.0
+        table.add_row(channel, str(tot["sent"]), str(tot["delivered"]), str(tot["dropped"]), str(tot["duplicated"]), f"{loss:.1%}")
+    console.print(table)
+    for change in ledger["changes"]:
+        console.print(f"live change from tick {change['from_tick']}: {change['plan'] or 'no faults'}")
 
 
 def _progress() -> Progress:
@@ -102,11 +123,12 @@ def run(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    faults: FaultsOpt = None,
 ) -> None:
     """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback."""
     from tools.launcher import launch_run
 
-    s = _load(scenario, seed)
+    s = _load(scenario, seed, faults)
     folder = _out(out, s)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     with _progress() as progress:
@@ -132,11 +154,12 @@ def reference(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    faults: FaultsOpt = None,
 ) -> None:
     """Run a scenario in this one process with the same agent and world functions, no Zenoh."""
     from tools.reference import run_reference
 
-    s = _load(scenario, seed)
+    s = _load(scenario, seed, faults)
     folder = _out(out, s, "-reference")
     with _progress() as progress:
         task = progress.add_task(f"{s.name} (reference)", total=s.ticks, info="")
