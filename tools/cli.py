@@ -167,6 +167,60 @@ def reference(
     _summary(metrics, folder)
 
 
+@app.command()
+def sweep(
+    scenario: ScenarioArg,
+    grid: Annotated[list[str], typer.Option("--grid", help="AXIS=v1,v2,... (repeat); axes: loss, burst, "
+                                            "delay_ticks, jitter_ticks, duplicate, max_age, observer")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="sweep folder (reused: finished runs are kept)")],
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="seeds per cell: the scenario's seed and the next ones")] = 1,
+    jobs: Annotated[Optional[int], typer.Option("--jobs", min=1, help="parallel runs (default: the core count)")] = None,
+    duration: Annotated[Optional[float], typer.Option("--duration", min=0.0, help="override the duration, s")] = None,
+    faults: FaultsOpt = None,
+) -> None:
+    """Run a scenario over a grid of estimate-channel faults and seeds (in-process reference runs)."""
+    from dataclasses import replace
+
+    from tools.sweep import SweepError, parse_grid, run_sweep
+
+    s = _load(scenario, None, faults)
+    if duration is not None:
+        if duration < s.dt:
+            typer.echo(f"error: --duration {duration:g} s is shorter than dt = {s.dt:g} s", err=True)
+            raise typer.Exit(2)
+        s = replace(s, duration=duration)
+    try:
+        g = parse_grid(grid)
+    except SweepError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    cells = len(g.cells())
+    with _progress() as progress:
+        task = progress.add_task(f"sweep {s.name}: {cells} cells x {seeds} seeds", total=cells * seeds, info="")
+
+        def on_done(done: int, total: int, row: dict) -> None:
+            progress.update(task, completed=done, total=total, info=", ".join(f"{k}={v}" for k, v in row["cell"].items()))
+
+        try:
+            rows = run_sweep(s, g, seeds, out, jobs=jobs, on_done=on_done)
+        except SweepError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    table = Table(title=f"sweep {s.name} ({seeds} seed(s) per cell): {out}")
+    names = [a for a, _ in g.axes]
+    for col in [*names, "settled", "settle s", "final |e| mm", "obs RMS mm/s", "chatter mm/s", "est loss"]:
+        table.add_column(col, justify="right")
+    for r in rows:
+        settle = "never" if r["settle_time_s"] is None else f"{r['settle_time_s']:.2f}"
+        table.add_row(
+            *[str(r[n]) if isinstance(r[n], str) else f"{r[n]:g}" for n in names],
+            f"{r['settled']}/{r['seeds']}", settle, f"{r['final_max_abs_distance_error_m'] * 1e3:.2f}",
+            f"{r['observer_rms_mps'] * 1e3:.2f}", f"{r['chatter_mps'] * 1e3:.3f}", f"{r['est_loss_realised']:.1%}",
+        )
+    console.print(table)
+    console.print(f"tables: {out / 'cells.csv'}, {out / 'runs.csv'}; figure: {out / 'heatmap.png'}")
+
+
 @app.command("scenarios")
 def list_scenarios() -> None:
     """List the built-in scenarios."""

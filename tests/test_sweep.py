@@ -1,0 +1,67 @@
+"""``zflock sweep`` end to end: a 2 x 2 grid, one seed, resumable."""
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from tools.cli import app
+from tools.sweep import SweepError, cell_scenario, parse_grid
+from world.scenario import load_scenario
+
+SHORT = Path(__file__).with_name("short.toml")
+runner = CliRunner()
+
+
+def test_small_sweep_end_to_end_and_resumable(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", str(SHORT), "--grid", "loss=0,0.5", "--grid", "delay_ticks=0,4", "--seeds", "1",
+            "--duration", "0.5", "--jobs", "2", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "settled" in result.output and "heatmap.png" in result.output
+    with open(out / "cells.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["loss"], r["delay_ticks"]) for r in rows] == [("0.0", "0.0"), ("0.0", "4.0"), ("0.5", "0.0"), ("0.5", "4.0")]
+    lossy = [float(r["est_loss_realised"]) for r in rows if r["loss"] == "0.5"]
+    assert all(0.4 < x < 0.6 for x in lossy)
+    assert all(float(r["est_loss_realised"]) == 0.0 for r in rows if r["loss"] == "0.0")
+    assert (out / "heatmap.png").read_bytes()[:4] == b"\x89PNG"
+    runs = sorted((out / "runs").glob("*.json"))
+    assert len(runs) == 4
+    stamps = [p.stat().st_mtime_ns for p in runs]
+    # a rerun with one more cell runs only that cell
+    again = runner.invoke(app, [*args[:4], "loss=0,0.5,0.9", *args[5:]])
+    assert again.exit_code == 0, again.output
+    assert [p.stat().st_mtime_ns for p in runs] == stamps
+    assert len(list((out / "runs").glob("*.json"))) == 6
+    row = json.loads(runs[0].read_text())
+    assert set(row) >= {"cell", "seed", "settle_time_s", "observer_rms_mps", "chatter_mps"}
+
+
+def test_grid_axes_build_the_plans():
+    base = load_scenario(str(SHORT))
+    grid = parse_grid(["observer=sign,unit", "loss=0.2", "burst=4", "jitter_ticks=3", "max_age=0.05"])
+    cells = grid.cells()
+    assert len(cells) == 2
+    s = cell_scenario(base, cells[1], 9)
+    assert (s.observer, s.compass, s.seed) == ("unit", False, 9)
+    rule = s.faults.rules[-1]
+    assert rule.loss.r.at(0) == pytest.approx(0.25)
+    assert rule.loss.p.at(0) / (rule.loss.p.at(0) + rule.loss.r.at(0)) == pytest.approx(0.2)
+    assert rule.order == "reorder" and rule.delay.high.at(0) == pytest.approx(0.03)
+    assert s.faults.staleness == "max_age" and s.faults.max_age == 0.05
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [("loss=2", "a probability must be <= 1"), ("speed=1", "unknown axis 'speed'"),
+     ("delay_ticks=1.5", "ticks are whole numbers"), ("observer=magic", "'magic' is not one of"), ("loss", "expected NAME=")],
+)
+def test_bad_grids_are_one_line_errors(spec, message, tmp_path):
+    with pytest.raises(SweepError, match=message):
+        parse_grid([spec])
+    result = runner.invoke(app, ["sweep", str(SHORT), "--grid", spec, "--out", str(tmp_path / "s")])
+    assert result.exit_code == 2 and message in result.output
