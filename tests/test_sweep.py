@@ -33,7 +33,7 @@ def test_small_sweep_end_to_end_and_resumable(tmp_path):
     assert len(runs) == 4
     stamps = [p.stat().st_mtime_ns for p in runs]
     # a rerun with one more cell runs only that cell
-    again = runner.invoke(app, [*args[:4], "loss=0,0.5,0.9", *args[5:]])
+    again = runner.invoke(app, [*args[:3], "loss=0,0.5,0.9", *args[4:]])
     assert again.exit_code == 0, again.output
     assert [p.stat().st_mtime_ns for p in runs] == stamps
     assert len(list((out / "runs").glob("*.json"))) == 6
