@@ -51,13 +51,17 @@ def run_agent(
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
+    repeat_s: float = 0.05,
     faults: Faults | None = None,
 ) -> AgentReport:
     """Run one agent until the world says STOP. Raises AgentError on failure.
 
     ``faults`` is the run's fault plan (default none): it decides which of the received
     messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
-    messages it uses, so the run stays deterministic."""
+    messages it uses, so the run stays deterministic. While it waits, it sends its last
+    estimate and command again every ``repeat_s``: over a lossy link (Zenoh over UDP) a
+    lost lockstep message is repeated instead of waited for forever; receivers key
+    messages by tick, so a repeat changes nothing."""
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     report = AgentReport(cfg.agent_id)
@@ -116,6 +120,21 @@ def run_agent(
             report.stop_reason = body
         return source, kind, tick, body
 
+    last_sent: list[tuple] = []  # (publisher, payload) of the newest estimate and command
+
+    def receive_repeating():
+        """receive(), sending ``last_sent`` again every repeat_s of silence; raises
+        _Silence after silence_timeout_s without any message."""
+        deadline = time.monotonic() + silence_timeout_s
+        while True:
+            try:
+                return receive(max(0.0, min(repeat_s, deadline - time.monotonic())))
+            except _Silence:
+                if time.monotonic() >= deadline:
+                    raise
+                for send, payload in last_sent:
+                    send(payload)
+
     # --- readiness ------------------------------------------------------------------
     heard: set[int] = set()
     heard_world = False
@@ -164,7 +183,8 @@ def run_agent(
     state = initial_state(cfg, first)
     estimate = outgoing_estimate(cfg, state, 0)
     command = None
-    send_estimate(codec.estimate(estimate))
+    last_sent[:] = [(send_estimate, codec.estimate(estimate))]
+    send_estimate(last_sent[0][1])
     sensings = {0: first}  # tick -> Sensing, from the one last used on
     tick = 0
     while True:
@@ -172,7 +192,7 @@ def run_agent(
         needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
         while not all(seq in estimates[j] for j, seq in needed.items()):
             try:
-                receive(silence_timeout_s)
+                receive_repeating()
             except _Silence:
                 waiting = [j for j, seq in needed.items() if seq not in estimates[j]]
                 raise AgentError(f"agent {me}: no estimate for tick {tick} from neighbours {waiting}") from None
@@ -185,8 +205,9 @@ def run_agent(
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
             result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
             state, estimate, command = result.state, result.estimate, result.command
-        send_estimate(codec.estimate(estimate))
-        send_command(codec.command(command))
+        last_sent[:] = [(send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
+        for send, payload in last_sent:
+            send(payload)
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq
@@ -194,7 +215,7 @@ def run_agent(
         sensings = {t: m for t, m in sensings.items() if t >= use.sense}
         while tick + 1 not in sensings:
             try:
-                msg = receive(silence_timeout_s)
+                msg = receive_repeating()
             except _Silence:
                 raise AgentError(f"agent {me}: no sensing for tick {tick + 1} within {silence_timeout_s:g} s") from None
             if report.stop_reason:

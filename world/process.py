@@ -46,8 +46,13 @@ def run_world(
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
     stop_grace_s: float = 5.0,
+    repeat_s: float = 0.05,
 ) -> dict:
-    """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
+    """Run the world of ``scenario``; returns the metrics (also written to ``out``).
+
+    While it waits for commands it sends the tick's sensing again every ``repeat_s`` to the
+    agents it has not heard, and it repeats STOP until the agents have left: over a lossy
+    link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
     codec = Codec(run_id, 1)
     n = scenario.n
@@ -126,14 +131,21 @@ def run_world(
         # commands[i - 1][tick]: agent i's commands from the one applied last on
         commands: list[dict[int, object]] = [{} for _ in agent_ids]
         for tick in range(scenario.ticks):
-            for i, sensing in zip(agent_ids, world.sense_all(tick)):
-                send_sense[i](codec.sense(sensing))
+            sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick))}
+            for i, payload in sent.items():
+                send_sense[i](payload)
+            silent_until = time.monotonic() + silence_timeout_s
             while not all(tick in c for c in commands):
                 try:
-                    msg = receive(silence_timeout_s)
+                    msg = receive(max(0.0, min(repeat_s, silent_until - time.monotonic())))
                 except _Silence:
                     missing = [i for i in agent_ids if tick not in commands[i - 1]]
-                    raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
+                    if time.monotonic() >= silent_until:
+                        raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
+                    for i in missing:
+                        send_sense[i](sent[i])
+                    continue
+                silent_until = time.monotonic() + silence_timeout_s
                 if msg is None:
                     continue
                 kind, sender, msg_tick, body = msg
@@ -155,10 +167,11 @@ def run_world(
         failure = str(exc)
     finally:
         reason = failure or "end of run"
+        stop = codec.stop(tick, reason)
         for i in agent_ids:
-            send_sense[i](codec.stop(tick, reason))
+            send_sense[i](stop)
         recorder.close()
-        _await_exits(inbox, alive, stop_grace_s)
+        _await_exits(inbox, alive, stop_grace_s, repeat_s, lambda i: send_sense[i](stop))
 
     if failure is not None:
         if recorder.count > 0:
@@ -181,16 +194,19 @@ def run_world(
     return write_results(out, scenario, recorder, extra)
 
 
-def _await_exits(inbox: queue.SimpleQueue, alive: set[int], grace_s: float) -> None:
-    """Keep the world's liveliness token until every agent that heard STOP has left (at
-    most ``grace_s``): an agent that saw the token drop before STOP would report the world
-    as lost, since Zenoh does not order liveliness against data."""
+def _await_exits(inbox: queue.SimpleQueue, alive: set[int], grace_s: float, repeat_s: float, resend) -> None:
+    """Keep the world's liveliness token until every live agent has left after STOP (at most
+    ``grace_s``), repeating STOP to them every ``repeat_s``: an agent that saw the token drop
+    before STOP would report the world as lost, since Zenoh does not order liveliness
+    against data, and a STOP can be lost on a lossy link."""
     deadline = time.monotonic() + grace_s
     while alive and time.monotonic() < deadline:
         try:
-            source, payload = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+            source, payload = inbox.get(timeout=max(0.0, min(repeat_s, deadline - time.monotonic())))
         except queue.Empty:
-            return
+            for i in alive:
+                resend(i)
+            continue
         if source == TOKEN and not payload[1]:
             alive.discard(int(payload[0].rsplit("/", 1)[1]))
 
