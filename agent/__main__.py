@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     parser.add_argument("--faults", default=None, help="the run's fault plan TOML (with its seed)")
+    parser.add_argument("--best-effort", action="store_true", help="best-effort publishers (lossy UDP links)")
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         faults = Faults(plan, cfg.dt, plan.seed)
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
     try:
-        with zenoh.open(conf) as session, ZenohTransport(session) as transport:
+        with zenoh.open(conf) as session, ZenohTransport(session, reliable=not args.best_effort) as transport:
             report = run_agent(cfg, transport, faults=faults)
     except AgentError as exc:
         print(str(exc), file=sys.stderr)

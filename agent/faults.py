@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 CHANNELS = ("est", "sense", "cmd")
-# The wire's message kinds (agent.wire.Kind) of each channel: part of the random key.
-CHANNEL_CODE = {"sense": 3, "est": 4, "cmd": 5}
+# The wire's message kinds (agent.wire.Kind) of each channel, and "net" for a link of
+# tools.proxy (packets, not messages): part of the random key.
+CHANNEL_CODE = {"sense": 3, "est": 4, "cmd": 5, "net": 100}
 WORLD = 0
 STALENESS = ("hold", "max_age")
 ORDERS = ("fifo", "reorder")

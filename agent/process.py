@@ -58,10 +58,12 @@ def run_agent(
 
     ``faults`` is the run's fault plan (default none): it decides which of the received
     messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
-    messages it uses, so the run stays deterministic. While it waits, it sends its last
-    estimate and command again every ``repeat_s``: over a lossy link (Zenoh over UDP) a
-    lost lockstep message is repeated instead of waited for forever; receivers key
-    messages by tick, so a repeat changes nothing."""
+    messages it uses, so the run stays deterministic. While it waits, it sends its last two
+    estimates and its last command again every ``repeat_s``: over a lossy link (Zenoh over
+    UDP) a lost lockstep message is repeated instead of waited for forever; receivers key
+    messages by tick, so a repeat changes nothing. (Under a fault plan that delays
+    estimates by D ticks a receiver may need an older one than these: combine such plans
+    with a lossless transport.)"""
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     report = AgentReport(cfg.agent_id)
@@ -120,12 +122,11 @@ def run_agent(
             report.stop_reason = body
         return source, kind, tick, body
 
-    last_sent: list[tuple] = []  # (publisher, payload) of the newest estimate and command
+    last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
 
-    def receive_repeating():
+    def receive_repeating(deadline: float):
         """receive(), sending ``last_sent`` again every repeat_s of silence; raises
-        _Silence after silence_timeout_s without any message."""
-        deadline = time.monotonic() + silence_timeout_s
+        _Silence at ``deadline`` (monotonic s). Repeats from others do not move it."""
         while True:
             try:
                 return receive(max(0.0, min(repeat_s, deadline - time.monotonic())))
@@ -190,9 +191,10 @@ def run_agent(
     while True:
         use = inbox_view.at(tick)
         needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
+        deadline = time.monotonic() + silence_timeout_s
         while not all(seq in estimates[j] for j, seq in needed.items()):
             try:
-                receive_repeating()
+                receive_repeating(deadline)
             except _Silence:
                 waiting = [j for j, seq in needed.items() if seq not in estimates[j]]
                 raise AgentError(f"agent {me}: no estimate for tick {tick} from neighbours {waiting}") from None
@@ -205,17 +207,20 @@ def run_agent(
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
             result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
             state, estimate, command = result.state, result.estimate, result.command
-        last_sent[:] = [(send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
-        for send, payload in last_sent:
+        # repeats cover the previous estimate too: a neighbour one tick behind still needs it
+        previous = last_sent[-2] if len(last_sent) > 1 else last_sent[0]
+        last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
+        for send, payload in last_sent[1:]:
             send(payload)
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq
             estimates[j] = {t: m for t, m in estimates[j].items() if t >= seq}
         sensings = {t: m for t, m in sensings.items() if t >= use.sense}
+        deadline = time.monotonic() + silence_timeout_s
         while tick + 1 not in sensings:
             try:
-                msg = receive_repeating()
+                msg = receive_repeating(deadline)
             except _Silence:
                 raise AgentError(f"agent {me}: no sensing for tick {tick + 1} within {silence_timeout_s:g} s") from None
             if report.stop_reason:

@@ -17,6 +17,7 @@ from typing import Callable
 import zenoh
 
 Callback = Callable[[str, bytes], None]
+CLIENT_CONNECT_S = 30
 LivelinessCallback = Callable[[str, bool], None]
 
 
@@ -30,12 +31,16 @@ def zenoh_config(
 
     Multicast scouting is off (reproducible runs that never leave the given endpoints), and
     ``open`` does not wait for scouted peers (it returns in milliseconds; readiness is proven
-    by the run's own handshake instead).
+    by the run's own handshake instead). A client keeps trying its endpoints for up to
+    ``CLIENT_CONNECT_S`` (Zenoh's default fails at once), so a client started before the
+    process it connects to is listening, or through a proxy, still joins.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
+    conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000}))
+    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect is not None:
@@ -71,16 +76,18 @@ class Transport(ABC):
 
 
 class ZenohTransport(Transport):
-    """Zenoh behind the seam. Publishers are reliable and block on congestion, so lockstep
-    messages are never dropped by a full queue."""
+    """Zenoh behind the seam. Publishers block on congestion, so lockstep messages are never
+    dropped by a full queue; they are reliable unless ``reliable=False`` (best effort: what
+    a lossy UDP link loses stays lost, and lockstep repeats it)."""
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, reliable: bool = True):
         self.session = session
+        self.reliability = zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT
         self._entities = []
 
     def publisher(self, key: str) -> Callable[[bytes], None]:
         pub = self.session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=self.reliability
         )
         self._entities.append(pub)
         return pub.put

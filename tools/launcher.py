@@ -75,11 +75,16 @@ def launch_run(
     run_id: str | None = None,
     on_status: Callable[[dict], None] | None = None,
     python: str = sys.executable,
+    world_listen: tuple[str, ...] = (),
+    agent_connect: dict[int, str] | None = None,
 ) -> RunResult:
     """Run ``scenario`` distributed on loopback; returns when every process has ended.
 
     ``scenario_source`` is what the world process loads (a built-in name or a path); the
-    world applies ``scenario.seed`` to it.
+    world applies ``scenario.seed`` to it. ``world_listen`` adds endpoints the world
+    listens on; an agent in ``agent_connect`` (id -> endpoint) runs as a Zenoh client
+    connected only to that endpoint (e.g. a ``zflock proxy`` in front of a world UDP
+    listener), so all its traffic takes that path.
     """
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
@@ -117,13 +122,17 @@ def launch_run(
         world = spawn(
             "world",
             ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
-             "--run-id", run_id, "--listen", world_ep, *fault_args],
+             "--run-id", run_id, "--listen", world_ep, *[a for ep in world_listen for a in ("--listen", ep)],
+             *fault_args],
         )
         for i in range(1, scenario.n + 1):
             cfg_path = out / "agents" / f"agent_{i}.json"
             scenario.agent_config(i, run_id).save(cfg_path)
-            spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), "--connect", world_ep,
-                                 "--listen", "tcp/127.0.0.1:0", *fault_args])
+            if agent_connect and i in agent_connect:
+                links = ["--mode", "client", "--connect", agent_connect[i], "--best-effort"]
+            else:
+                links = ["--connect", world_ep, "--listen", "tcp/127.0.0.1:0"]
+            spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), *links, *fault_args])
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, 1)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))

@@ -145,12 +145,12 @@ def run_world(
                     for i in missing:
                         send_sense[i](sent[i])
                     continue
-                silent_until = time.monotonic() + silence_timeout_s
                 if msg is None:
                     continue
                 kind, sender, msg_tick, body = msg
-                if kind is Kind.COMMAND and msg_tick == tick:
+                if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1]:
                     commands[sender - 1][tick] = body
+                    silent_until = time.monotonic() + silence_timeout_s
             ordered = [c[tick] for c in commands]
             use = command_inbox.at(tick)
             inputs = world.inputs_of(applied_commands(ordered, use, commands))

@@ -1,0 +1,190 @@
+"""``zflock proxy``: UDP and TCP through the fault models, and a flocking run through it."""
+
+import math
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from agent.faults import LinkFates
+from tests.conftest import shortened
+from tools.launcher import launch_run
+from tools.proxy import Endpoint, LinkProxy, ProxyThread, parse_endpoint, parse_fraction, parse_seconds, proxy_plan
+from tools.reference import run_reference
+from world.scenario import scenario_to_toml
+
+LOOPBACK = "127.0.0.1"
+
+
+def udp_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((LOOPBACK, 0))
+    return s
+
+
+def free_udp_port() -> int:
+    with udp_socket() as s:
+        return s.getsockname()[1]
+
+
+def predicted(plan, seed, n, src=1, dst=2):
+    """The fates the pure model gives packets 0..n-1 of the first client's ``up`` line."""
+    fates = LinkFates(seed, "net", src, dst)
+    for seq in range(n):
+        fates.arrive(seq, 0.001 * seq, plan)
+    fates.serve_until(math.inf)
+    return dict(fates.take_resolved())
+
+
+def test_option_parsing():
+    assert parse_seconds("20ms") == pytest.approx(0.02) and parse_seconds("0.5") == 0.5
+    assert parse_fraction("10%") == pytest.approx(0.1) and parse_fraction("0.25") == 0.25
+    assert parse_endpoint("udp/127.0.0.1:7447") == Endpoint("udp", LOOPBACK, 7447)
+    for bad in ("udp:127.0.0.1:1", "quic/127.0.0.1:1"):
+        with pytest.raises(ValueError):
+            parse_endpoint(bad)
+
+
+def test_udp_loss_and_delay_measured_at_the_receiver_match_the_plan():
+    """600 numbered, time-stamped datagrams through delay 20 ms +- 5 ms and 10 % loss: the
+    receiver misses exactly the packets the model drops, and each arrives no earlier than
+    planned and only a little later (scheduling)."""
+    n, seed = 600, 3
+    plan = proxy_plan(0.020, 0.005, 0.10, reorder=True)
+    receiver = udp_socket()
+    receiver.settimeout(1.0)
+    arrivals = {}
+
+    def receive():
+        try:
+            while True:
+                data = receiver.recv(64)
+                seq, sent = struct.unpack("!Id", data)
+                arrivals[seq] = time.monotonic() - sent
+        except socket.timeout:
+            pass
+
+    reader = threading.Thread(target=receive)
+    reader.start()
+    to = Endpoint("udp", LOOPBACK, receiver.getsockname()[1])
+    try:
+        with ProxyThread(LinkProxy(Endpoint("udp", LOOPBACK, 0), to, plan, seed)) as proxy:
+            front = proxy.start()
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+                for seq in range(n):
+                    sender.sendto(struct.pack("!Id", seq, time.monotonic()), (front.host, front.port))
+                    time.sleep(0.001)  # pacing of the traffic under test, not synchronisation
+                reader.join()
+                stats = proxy.snapshot()["up"]
+    finally:
+        receiver.close()
+    fates = predicted(plan, seed, n)
+    assert set(arrivals) == {seq for seq, f in fates.items() if f.delivered}
+    loss = 1 - len(arrivals) / n
+    assert abs(loss - 0.10) < 4.5 * math.sqrt(0.09 / n)
+    assert stats["dropped"] == {"loss": n - len(arrivals)}
+    planned = [fates[seq].delays[0] for seq in arrivals]
+    assert abs(sum(planned) / len(planned) - 0.020) < 4.5 * 0.01 / math.sqrt(12 * len(planned))
+    assert min(arrivals[s] - fates[s].delays[0] for s in arrivals) > -0.001
+    assert sum(arrivals.values()) / len(arrivals) - sum(planned) / len(planned) < 0.015
+
+
+def test_tcp_turns_loss_into_delay_and_keeps_the_stream():
+    """Over TCP nothing is lost: a lost segment arrives one RTO late, everything behind it
+    waits, and the bytes arrive complete and in order."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind((LOOPBACK, 0))
+    server.listen(1)
+    server.settimeout(10)
+    received = bytearray()
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            while data := conn.recv(65536):
+                received.extend(data)
+
+    thread = threading.Thread(target=serve)
+    thread.start()
+    payload = bytes(range(256)) * 40
+    plan = proxy_plan(0.002, 0.0, 0.3)
+    try:
+        proxy = LinkProxy(Endpoint("tcp", LOOPBACK, 0), Endpoint("tcp", LOOPBACK, server.getsockname()[1]), plan, 1,
+                          rto_s=0.05)
+        with ProxyThread(proxy) as pt:
+            front = pt.start()
+            with socket.create_connection((front.host, front.port)) as client:
+                for k in range(0, len(payload), 256):
+                    client.sendall(payload[k : k + 256])
+                    time.sleep(0.002)  # separate segments, so that some are "lost"
+            thread.join(timeout=20)
+            stats = pt.snapshot()["up"]
+    finally:
+        server.close()
+    assert bytes(received) == payload
+    assert stats["dropped"] == {} and stats["retransmitted"] > 0
+    assert stats["retransmitted"] == sum(not f.delivered for f in predicted(plan, 1, stats["packets"]).values())
+    assert stats["max_delay_s"] >= 0.05
+
+
+def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
+    """Agent 5 is a Zenoh client whose every message (sensing, commands, its and its
+    neighbours' estimates) crosses a UDP proxy losing 10 % of the datagrams. Lockstep
+    waits, so lost messages are repeated by the waiting processes: the run completes and
+    still equals the reference bit for bit; the proxy's realised loss matches its plan."""
+    scenario = shortened(paper, 0.5)
+    source = tmp_path / "scenario.toml"
+    source.write_text(scenario_to_toml(scenario))
+    world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
+    plan = proxy_plan(0.002, 0.001, 0.10)
+    with ProxyThread(LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), plan, seed=5)) as proxy:
+        front = proxy.start()
+        result = launch_run(scenario, str(source), tmp_path / "dist", world_listen=(world_udp,),
+                            agent_connect={5: str(front)})
+        stats = proxy.snapshot()
+    assert result.ok, result.failure
+    run_reference(scenario, tmp_path / "ref")
+    assert (tmp_path / "dist" / "series.npz").read_bytes() == (tmp_path / "ref" / "series.npz").read_bytes()
+    packets = stats["up"]["packets"] + stats["down"]["packets"]
+    dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
+    assert packets > 200 and stats["up"]["dropped"] and stats["down"]["dropped"]
+    assert abs(dropped / packets - 0.10) < 4.5 * math.sqrt(0.09 / packets)
+    assert stats["up"]["mean_delay_s"] == pytest.approx(0.002, abs=0.001)
+
+
+def test_proxy_command_line_reports_and_stops_on_ctrl_c():
+    zflock = Path(sys.executable).with_name("zflock")
+    receiver = udp_socket()
+    proc = subprocess.Popen(
+        [str(zflock), "proxy", "--listen", f"udp/{LOOPBACK}:0", "--to", f"udp/{LOOPBACK}:{receiver.getsockname()[1]}",
+         "--loss", "50%", "--delay", "1ms", "--stats-every", "0.2s"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        first = proc.stdout.readline()
+        assert first.startswith("proxy udp/127.0.0.1:"), first + proc.stderr.read()
+        port = int(first.split()[1].rsplit(":", 1)[1])
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+            for k in range(40):
+                sender.sendto(b"x%d" % k, (LOOPBACK, port))
+        # the proxy prints its statistics every 0.2 s: stop it once they show every datagram
+        deadline = time.monotonic() + 20
+        for line in proc.stdout:
+            if " up: 40 in" in line or time.monotonic() > deadline:
+                break
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        receiver.close()
+    assert proc.returncode == 0, err
+    last = [ln for ln in out.splitlines() if " up: " in ln][-1]
+    assert "40 in" in last
