@@ -1071,6 +1071,16 @@ def load_fault_plan(path: str | Path, n: int | None = None) -> FaultPlan:
     return parse_fault_text(text, str(path), n, path.parent)
 
 
+def apply_change(faults: Faults, from_tick: int, plan_toml: str) -> bool:
+    """Put a live change (a plan TOML, "" for none) in force from ``from_tick``, once: a
+    repeated change is a no-op. Returns True if it was new; raises ValueError (or
+    FaultPlanError) when it cannot be applied."""
+    if any(start == from_tick for start, _ in faults.epochs[1:]):
+        return False
+    faults.change(from_tick, parse_fault_text(plan_toml, "fault change") if plan_toml else None)
+    return True
+
+
 def plan_to_toml(plan: FaultPlan) -> str:
     """The plan as a ``[faults]`` TOML document (readable by :func:`parse_fault_text`)."""
     scalars = {k: v for k, v in plan.table.items() if not _is_table_list(v)}

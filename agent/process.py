@@ -1,7 +1,7 @@
 """The agent process: a thin lockstep loop around :func:`agent.step.agent_step`.
 
-It subscribes to its own sensing key and its neighbours' estimate keys only, and publishes
-only its own estimate and command keys. Readiness is proven before tick 0: the agent sends
+It subscribes to its own sensing key, its neighbours' estimate keys and the run's
+fault-change key only, and publishes only its own estimate and command keys. Readiness is proven before tick 0: the agent sends
 HELLO on its estimate key until the run starts, and reports READY to the world once it has
 heard the world's PROBE and a HELLO (or an estimate) from every neighbour.
 """
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.config import AgentConfig
-from agent.faults import Faults
+from agent.faults import FaultPlanError, Faults, apply_change
 from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
@@ -25,6 +25,7 @@ from agent.wire import Codec, Keys, Kind, WireError
 
 SENSE = "sense"
 WORLD_TOKEN = "world-token"
+CHANGE = "fault-change"
 
 
 class AgentError(RuntimeError):
@@ -78,6 +79,7 @@ def run_agent(
         return on_payload
 
     transport.subscribe(keys.sense(me), deliver(SENSE))
+    transport.subscribe(keys.fault_changes(), deliver(CHANGE))
     for j in neighbours:
         transport.subscribe(keys.estimate(j), deliver(j))
     transport.watch_tokens(keys.alive_world(), lambda key, alive: inbox.put((WORLD_TOKEN, key, alive)))
@@ -85,6 +87,7 @@ def run_agent(
     send_command = transport.publisher(keys.command(me))
     transport.declare_token(keys.alive_agent(me))
 
+    faults = faults or Faults(None, cfg.dt, 0)
     # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
     estimates: dict[int, dict] = {j: {} for j in neighbours}
     oldest_useful = {j: 0 for j in neighbours}
@@ -109,6 +112,14 @@ def run_agent(
             kind, sender, tick, body = codec.decode(payload)
         except WireError as exc:
             report.rejected[exc.reason] += 1
+            return None
+        if source == CHANGE:
+            if kind is Kind.FAULT_CHANGE and sender == 0:
+                try:
+                    apply_change(faults, tick, body)
+                except (ValueError, FaultPlanError) as exc:
+                    raise AgentError(f"agent {me}: cannot apply the fault change from tick {tick}: {exc}") from None
+                send_command(codec.fault_ack(me, tick))
             return None
         expected_sender = 0 if source == SENSE else source
         if sender != expected_sender:
@@ -179,7 +190,6 @@ def run_agent(
             send_command(ready)
 
     # --- lockstep -------------------------------------------------------------------
-    faults = faults or Faults(None, cfg.dt, 0)
     inbox_view = AgentInbox(cfg, faults)
     state = initial_state(cfg, first)
     estimate = outgoing_estimate(cfg, state, 0)

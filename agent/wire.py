@@ -30,6 +30,12 @@ class Kind(IntEnum):
     COMMAND = 5  # agent -> world: (v, w) of one tick plus what the recorder logs
     STOP = 6  # world -> agent: the run is over (body: reason)
     STATUS = 7  # world -> anyone listening: progress
+    FAULT_REQUEST = 8  # zflock fault -> world: [request id, set|clear|show, plan TOML, from tick or -1]
+    FAULT_CHANGE = 9  # world -> agents: [from tick, plan TOML ("" = no faults)]
+    FAULT_ACK = 10  # agent -> world on its command key: [from tick] of the change it applied
+    FAULT_REPLY = 11  # world -> zflock fault: [request id, what happened (dict)]
+
+FAULT_ACTIONS = ("set", "clear", "show")
 
 
 class WireError(ValueError):
@@ -61,6 +67,15 @@ class Keys:
 
     def status(self) -> str:
         return f"{self.prefix}/status"
+
+    def fault_requests(self) -> str:
+        return f"{self.prefix}/fault/request"
+
+    def fault_changes(self) -> str:
+        return f"{self.prefix}/fault/change"
+
+    def fault_replies(self) -> str:
+        return f"{self.prefix}/fault/reply"
 
     def alive_world(self) -> str:
         return f"{self.prefix}/alive/world"
@@ -186,6 +201,18 @@ class Codec:
     def status(self, tick: int, body: dict) -> bytes:
         return self._pack(Kind.STATUS, WORLD_ID, tick, [body])
 
+    def fault_request(self, request_id: str, action: str, plan_toml: str, from_tick: int) -> bytes:
+        return self._pack(Kind.FAULT_REQUEST, WORLD_ID, -1, [request_id, action, plan_toml, from_tick])
+
+    def fault_change(self, from_tick: int, plan_toml: str) -> bytes:
+        return self._pack(Kind.FAULT_CHANGE, WORLD_ID, from_tick, [plan_toml])
+
+    def fault_ack(self, sender: int, from_tick: int) -> bytes:
+        return self._pack(Kind.FAULT_ACK, sender, from_tick, [])
+
+    def fault_reply(self, request_id: str, info: dict) -> bytes:
+        return self._pack(Kind.FAULT_REPLY, WORLD_ID, -1, [request_id, info])
+
     def sense(self, s: Sensing) -> bytes:
         body = [
             s.t,
@@ -209,7 +236,10 @@ class Codec:
         """Return ``(kind, sender, tick, message)``; raise WireError for anything invalid.
 
         ``message`` is a Sensing, Estimate or Command for those kinds, the pid for READY,
-        the reason for STOP, the dict for STATUS, and None for HELLO and PROBE.
+        the reason for STOP, the dict for STATUS, None for HELLO, PROBE and FAULT_ACK
+        (whose tick is the change's), ``(request id, action, plan TOML, from tick)`` for
+        FAULT_REQUEST, the plan TOML for FAULT_CHANGE (tick: from when), and
+        ``(request id, dict)`` for FAULT_REPLY.
         """
         if len(payload) > MAX_PAYLOAD:
             raise WireError("oversized")
@@ -237,8 +267,24 @@ class Codec:
             raise WireError(f"{kind.name.lower()} body") from exc
 
     def _body(self, kind: Kind, sender: int, tick: int, body: list) -> object:
-        if kind in (Kind.HELLO, Kind.PROBE):
+        if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK):
             return None
+        if kind is Kind.FAULT_REQUEST:
+            request_id, action, plan_toml, from_tick = body
+            if not (isinstance(request_id, str) and action in FAULT_ACTIONS and isinstance(plan_toml, str)
+                    and type(from_tick) is int):
+                raise WireError("fault request body")
+            return request_id, action, plan_toml, from_tick
+        if kind is Kind.FAULT_CHANGE:
+            (plan_toml,) = body
+            if not isinstance(plan_toml, str):
+                raise WireError("fault change body")
+            return plan_toml
+        if kind is Kind.FAULT_REPLY:
+            request_id, info = body
+            if not (isinstance(request_id, str) and isinstance(info, dict)):
+                raise WireError("fault reply body")
+            return request_id, info
         if kind is Kind.READY:
             (pid,) = body
             if type(pid) is not int:

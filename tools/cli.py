@@ -285,6 +285,59 @@ def proxy(
         raise typer.Exit(1)
 
 
+fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (lockstep: from a stated tick).")
+app.add_typer(fault_app, name="fault")
+RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
+TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one)")]
+AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time, s")]
+
+
+def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None) -> dict:
+    from agent.faults import FaultPlanError
+    from tools.faultctl import FaultControlError, request
+
+    try:
+        reply = request(run_dir, action, plan, tick=tick, at_s=at)
+    except FaultPlanError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    except FaultControlError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    if "error" in reply:
+        typer.echo(f"error: {reply['error']}", err=True)
+        raise typer.Exit(1)
+    return reply
+
+
+@fault_app.command("set")
+def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fault plan TOML ([faults] table)")],
+              tick: TickOpt = None, at: AtOpt = None) -> None:
+    """Replace the run's fault plan from a tick on."""
+    reply = _fault_request(run_dir, "set", plan, tick, at)
+    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}")
+
+
+@fault_app.command("clear")
+def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> None:
+    """No faults from a tick on."""
+    reply = _fault_request(run_dir, "clear", None, tick, at)
+    console.print(f"no faults from tick {reply['applied_from_tick']}")
+
+
+@fault_app.command("show")
+def fault_show(run_dir: RunDirArg) -> None:
+    """Print the plans of the run (each with the tick it is in force from) and pending changes."""
+    reply = _fault_request(run_dir, "show")
+    console.print(f"run at tick {reply['tick']}, fault seed {reply['seed']}")
+    for plan in reply["plans"]:
+        console.print(f"from tick {plan['from_tick']}: " + ("no faults" if not plan["toml"] else ""))
+        if plan["toml"]:
+            console.print(plan["toml"].rstrip(), markup=False)
+    for p in reply["pending"]:
+        console.print(f"pending: {p['action']} from tick {p['from_tick']} (request {p['request']})")
+
+
 @app.command("scenarios")
 def list_scenarios() -> None:
     """List the built-in scenarios."""

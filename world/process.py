@@ -21,10 +21,12 @@ from agent.inbox import CommandInbox, applied_commands
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
+from world.live_faults import LiveFaults
 from world.record import Recorder, edge_distance_errors, prepare_run_folder, write_results
 from world.scenario import Scenario
 
 TOKEN = "token"
+CONTROL = "control"
 
 
 class WorldError(RuntimeError):
@@ -62,6 +64,7 @@ def run_world(
     recorder = Recorder(world, out)
     faults = Faults(scenario.faults, scenario.dt, scenario.seed)
     command_inbox = CommandInbox(n, faults)
+    live = LiveFaults(faults, n)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     rejected: Counter = Counter()
     agent_ids = range(1, n + 1)
@@ -69,8 +72,11 @@ def run_world(
     for i in agent_ids:
         transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
     transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
+    transport.subscribe(keys.fault_requests(), lambda key, payload: inbox.put((CONTROL, payload)))
     send_sense = {i: transport.publisher(keys.sense(i)) for i in agent_ids}
     send_status = transport.publisher(keys.status())
+    send_change = transport.publisher(keys.fault_changes())
+    send_reply = transport.publisher(keys.fault_replies())
     transport.declare_token(keys.alive_world())
 
     alive: set[int] = set()
@@ -93,6 +99,14 @@ def run_world(
             kind, sender, tick, body = codec.decode(payload)
         except WireError as exc:
             rejected[exc.reason] += 1
+            return None
+        if source == CONTROL:
+            if kind is Kind.FAULT_REQUEST:
+                done = live.answered(body[0])
+                if done is not None:  # a repeated request whose reply was lost
+                    send_reply(codec.fault_reply(body[0], done))
+                else:
+                    live.request(body)
             return None
         if sender != source:
             rejected["sender"] += 1
@@ -130,7 +144,29 @@ def run_world(
         last_status = loop_start
         # commands[i - 1][tick]: agent i's commands from the one applied last on
         commands: list[dict[int, object]] = [{} for _ in agent_ids]
+        def distribute(from_tick: int, plan_toml: str) -> None:
+            """Send a change to every agent until each has acknowledged it."""
+            change = codec.fault_change(from_tick, plan_toml)
+            acked: set[int] = set()
+            silent_until = time.monotonic() + silence_timeout_s
+            while len(acked) < n:
+                send_change(change)
+                try:
+                    msg = receive(repeat_s)
+                except _Silence:
+                    if time.monotonic() >= silent_until:
+                        raise WorldError(f"tick {from_tick}: agents {sorted(set(agent_ids) - acked)} "
+                                         f"did not acknowledge a fault change within {silence_timeout_s:g} s")
+                    continue
+                if msg is not None and msg[0] is Kind.FAULT_ACK and msg[2] == from_tick:
+                    acked.add(msg[1])
+
         for tick in range(scenario.ticks):
+            for request in live.due(tick):
+                reply, change = live.decide(request, tick)
+                if change is not None:
+                    distribute(*change)
+                send_reply(codec.fault_reply(request[0], reply))
             sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick))}
             for i, payload in sent.items():
                 send_sense[i](payload)
@@ -170,6 +206,8 @@ def run_world(
         stop = codec.stop(tick, reason)
         for i in agent_ids:
             send_sense[i](stop)
+        for request in live.pending:
+            send_reply(codec.fault_reply(request[0], {"error": f"the run ended at tick {tick} before tick {request[3]}"}))
         recorder.close()
         _await_exits(inbox, alive, stop_grace_s, repeat_s, lambda i: send_sense[i](stop))
 

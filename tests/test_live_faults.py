@@ -1,0 +1,67 @@
+"""``zflock fault set|clear|show`` against a running lockstep run."""
+
+import json
+import threading
+
+from typer.testing import CliRunner
+
+from agent.faults import Faults, parse_fault_table
+from tests.conftest import shortened
+from tools.cli import app
+from tools.faultctl import request
+from tools.launcher import launch_run
+from tools.reference import run_reference
+from world.scenario import scenario_to_toml
+
+CUT = '[faults]\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 1.0 }\n'
+
+
+def test_live_set_and_clear_apply_from_their_ticks_and_replay_in_the_reference(paper, tmp_path):
+    scenario = shortened(paper, 6.0)
+    source = tmp_path / "scenario.toml"
+    source.write_text(scenario_to_toml(scenario))
+    plan_file = tmp_path / "cut.toml"
+    plan_file.write_text(CUT)
+    out = tmp_path / "run"
+    replies, errors = {}, []
+
+    def control(now: int) -> None:
+        try:
+            replies["show"] = request(out, "show")
+            replies["set"] = request(out, "set", plan_file, tick=now + 150)
+            replies["clear"] = request(out, "clear", tick=now + 250)
+        except Exception as exc:  # reported by the main thread
+            errors.append(exc)
+
+    threads = []
+
+    def on_status(status):
+        if not threads:
+            threads.append(threading.Thread(target=control, args=(status["tick"],)))
+            threads[0].start()
+
+    result = launch_run(scenario, str(source), out, on_status=on_status)
+    for t in threads:
+        t.join()
+    assert result.ok, result.failure
+    assert not errors, errors
+    start, end = replies["set"]["applied_from_tick"], replies["clear"]["applied_from_tick"]
+    assert replies["show"]["plans"] == [{"from_tick": 0, "toml": ""}]
+    assert 0 < start < end < scenario.ticks
+    ledger = json.loads((out / "metrics.json").read_text())["faults"]
+    assert [c["from_tick"] for c in ledger["changes"]] == [start, end]
+    link = next(r for r in ledger["links"] if (r["channel"], r["from"], r["to"]) == ("est", 1, 2))
+    assert link["dropped"] == {"loss": end - start}
+    assert all(not r["dropped"] for r in ledger["links"] if r is not link)
+    # the recorded changes replay in the reference to the same bytes
+    faults = Faults(None, scenario.dt, scenario.seed)
+    faults.change(start, parse_fault_table(ledger["changes"][0]["plan"], "replay", scenario.n))
+    faults.change(end, None)
+    run_reference(scenario, tmp_path / "ref", faults=faults)
+    assert (tmp_path / "ref" / "series.npz").read_bytes() == (out / "series.npz").read_bytes()
+
+
+def test_fault_commands_need_a_running_run(tmp_path):
+    result = CliRunner().invoke(app, ["fault", "show", str(tmp_path)])
+    assert result.exit_code == 1
+    assert "not the folder of a run started by zflock run" in result.output

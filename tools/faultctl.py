@@ -1,0 +1,63 @@
+"""``zflock fault set|clear|show``: change the fault plan of a running run over Zenoh.
+
+The run folder tells where the run is: ``connect.json`` (run id and the world's endpoint,
+written by the launcher) and ``scenario.toml`` (for dt). A request is repeated until the
+world answers it (Zenoh routes form asynchronously); the world applies a change at the
+boundary before the requested tick (see :mod:`world.live_faults`).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import secrets
+import time
+import tomllib
+from pathlib import Path
+
+import zenoh
+
+from agent.faults import load_fault_plan, plan_to_toml
+from agent.transport import ZenohTransport, zenoh_config
+from agent.wire import Codec, Keys, Kind, WireError
+
+RETRY_S = 0.05
+
+
+class FaultControlError(RuntimeError):
+    """The run cannot be reached or refused the request; one line."""
+
+
+def run_endpoint(run_dir: Path) -> tuple[str, list[str], float]:
+    """(run id, connect endpoints, dt s) of a run folder."""
+    try:
+        info = json.loads((run_dir / "connect.json").read_text())
+        dt = float(tomllib.loads((run_dir / "scenario.toml").read_text())["dt"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run ({exc})") from None
+    return info["run_id"], info["connect"], dt
+
+
+def request(run_dir: Path, action: str, plan_path: Path | None = None, *, tick: int | None = None,
+            at_s: float | None = None, timeout_s: float = 10.0) -> dict:
+    """Send one request and return the world's reply (a dict; ``error`` when refused)."""
+    run_id, connect, dt = run_endpoint(run_dir)
+    plan_toml = plan_to_toml(load_fault_plan(plan_path)) if plan_path is not None else ""
+    from_tick = tick if tick is not None else (round(at_s / dt) if at_s is not None else -1)
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    request_id = secrets.token_hex(6)
+    replies: queue.SimpleQueue = queue.SimpleQueue()
+    payload = codec.fault_request(request_id, action, plan_toml, from_tick)
+    with zenoh.open(zenoh_config("peer", listen=[], connect=connect)) as session, ZenohTransport(session) as tr:
+        tr.subscribe(keys.fault_replies(), lambda key, data: replies.put(data))
+        send = tr.publisher(keys.fault_requests())
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            send(payload)
+            try:
+                kind, _, _, body = codec.decode(replies.get(timeout=RETRY_S))
+            except (queue.Empty, WireError):
+                continue
+            if kind is Kind.FAULT_REPLY and body[0] == request_id:
+                return body[1]
+    raise FaultControlError(f"run {run_id} at {', '.join(connect)}: no answer within {timeout_s:g} s (is it still running?)")
