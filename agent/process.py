@@ -52,7 +52,7 @@ def run_agent(
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
-    repeat_s: float = 0.05,
+    repeat_s: float = 0.02,
     faults: Faults | None = None,
 ) -> AgentReport:
     """Run one agent until the world says STOP. Raises AgentError on failure.

@@ -18,6 +18,7 @@ import zenoh
 
 Callback = Callable[[str, bytes], None]
 CLIENT_CONNECT_S = 30
+UDP_HANDSHAKE_MS = 1000
 LivelinessCallback = Callable[[str, bool], None]
 
 
@@ -41,6 +42,10 @@ def zenoh_config(
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
     conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000}))
     conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    if any(ep.startswith("udp/") for ep in (listen or []) + (connect or [])):
+        # a lost handshake datagram costs this long before Zenoh tries again (default 10 s)
+        conf.insert_json5("transport/unicast/open_timeout", json.dumps(UDP_HANDSHAKE_MS))
+        conf.insert_json5("transport/unicast/accept_timeout", json.dumps(UDP_HANDSHAKE_MS))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect is not None:

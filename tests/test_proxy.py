@@ -135,25 +135,35 @@ def test_tcp_turns_loss_into_delay_and_keeps_the_stream():
 
 def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
     """Agent 5 is a Zenoh client whose every message (sensing, commands, its and its
-    neighbours' estimates) crosses a UDP proxy losing 10 % of the datagrams. Lockstep
-    waits, so lost messages are repeated by the waiting processes: the run completes and
-    still equals the reference bit for bit; the proxy's realised loss matches its plan."""
-    scenario = shortened(paper, 0.5)
+    neighbours' estimates) crosses a UDP proxy losing 10 % of the datagrams once the run
+    is under way. Lockstep waits, so lost messages are repeated by the waiting processes:
+    the run completes and still equals the reference bit for bit; the proxy's realised
+    loss matches its plan. (Zenoh does not repeat route declarations, so the loss starts
+    when the run reports its first tick, after readiness proved every route.)"""
+    scenario = shortened(paper, 0.6)
     source = tmp_path / "scenario.toml"
     source.write_text(scenario_to_toml(scenario))
     world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
-    plan = proxy_plan(0.002, 0.001, 0.10)
-    with ProxyThread(LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), plan, seed=5)) as proxy:
+    link = LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), proxy_plan(0.002, 0.001), seed=5)
+    with ProxyThread(link) as proxy:
         front = proxy.start()
+        lossy = []
+
+        def on_status(status):
+            if not lossy:
+                lossy.append(status["tick"])
+                link.set_plan(proxy_plan(0.002, 0.001, 0.10))
+                proxy.reset_stats()
+
         result = launch_run(scenario, str(source), tmp_path / "dist", world_listen=(world_udp,),
-                            agent_connect={5: str(front)})
+                            agent_connect={5: str(front)}, on_status=on_status)
         stats = proxy.snapshot()
     assert result.ok, result.failure
     run_reference(scenario, tmp_path / "ref")
     assert (tmp_path / "dist" / "series.npz").read_bytes() == (tmp_path / "ref" / "series.npz").read_bytes()
     packets = stats["up"]["packets"] + stats["down"]["packets"]
     dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
-    assert packets > 200 and stats["up"]["dropped"] and stats["down"]["dropped"]
+    assert lossy and packets > 150 and stats["up"]["dropped"] and stats["down"]["dropped"]
     assert abs(dropped / packets - 0.10) < 4.5 * math.sqrt(0.09 / packets)
     assert stats["up"]["mean_delay_s"] == pytest.approx(0.002, abs=0.001)
 

@@ -433,6 +433,12 @@ class ProxyThread:
     def snapshot(self) -> dict:
         return asyncio.run_coroutine_threadsafe(_call(self.proxy.snapshot), self._loop).result(timeout=10)
 
+    def reset_stats(self) -> None:
+        """Count from now on (e.g. after a plan change)."""
+        def reset():
+            self.proxy.stats = {d: DirectionStats() for d in DIRECTIONS}
+        asyncio.run_coroutine_threadsafe(_call(reset), self._loop).result(timeout=10)
+
     def stop(self) -> None:
         if self._thread.is_alive():
             asyncio.run_coroutine_threadsafe(_call(self.proxy.close), self._loop).result(timeout=10)

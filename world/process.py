@@ -48,7 +48,7 @@ def run_world(
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
     stop_grace_s: float = 5.0,
-    repeat_s: float = 0.05,
+    repeat_s: float = 0.02,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
