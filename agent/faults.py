@@ -179,9 +179,6 @@ class Constant:
     def seconds(self, u: float, t: float) -> float:
         return max(0.0, self.value.at(t))
 
-    def mean(self, t: float) -> float:
-        return self.seconds(0.5, t)
-
 
 @dataclass(frozen=True)
 class Uniform:
@@ -976,6 +973,8 @@ def _delay_model(r: _Reader, base: Path | None):
             raise r.fail("path", f"cannot read delays (one number of seconds per line): {exc}") from None
         if not samples or any(not math.isfinite(x) or x < 0 for x in samples):
             raise r.fail("path", "needs at least one finite delay >= 0 s")
+        # the plan as written (e.g. into a run folder) must find the trace from anywhere
+        path = r.data["path"] = str(file.resolve())
         model = Empirical(path, tuple(samples))
     r.reject_unknown()
     return model

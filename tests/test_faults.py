@@ -1,6 +1,7 @@
 """Fault plans and fates: purity, statistics, models, the timeline, the file format."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -289,3 +290,33 @@ from = 2.0
     again = parse_fault_text(plan_to_toml(p), "again.toml", n=5)
     assert again == p
     assert again.rules[0].loss.one_minus_h.at(0) == 0.9
+
+
+def test_a_scenario_carries_its_plan_and_writes_it_back(tmp_path):
+    from world.scenario import ScenarioError, parse_scenario, scenario_to_toml
+
+    short = (Path(__file__).with_name("short.toml")).read_text()
+    trace = tmp_path / "delays.txt"
+    trace.write_text("0.02\n")
+    text = short + f'\n[faults]\nseed = 3\n[[faults.link]]\ndelay = {{ model = "trace", path = "{trace.name}" }}\n'
+    scenario = parse_scenario(text, str(tmp_path / "s.toml"))
+    assert scenario.faults.seed == 3
+    # written back (e.g. into a run folder elsewhere), the plan still finds its trace
+    again = parse_scenario(scenario_to_toml(scenario), "/elsewhere/scenario.toml")
+    assert again.faults == scenario.faults
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(short + '\n[faults]\n[[faults.freeze]]\nagents = [7]\n', "s.toml")
+    assert str(err.value) == "s.toml: faults.freeze[0].agents: agent id 7 out of range 1..5"
+
+
+def test_run_rejects_a_bad_plan_file_before_starting_anything(tmp_path):
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text('[faults]\n[[faults.link]]\nloss = { model = "bernoulli", p = 2 }\n')
+    result = CliRunner().invoke(app, ["run", "paper-flocking", "--faults", str(plan), "--out", str(tmp_path / "run")])
+    assert result.exit_code == 2
+    assert result.output.strip() == f"error: {plan}: faults.link[0].loss.p: must be <= 1, got 2"
+    assert not (tmp_path / "run").exists()
