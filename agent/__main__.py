@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import zenoh
 
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         "stop": report.stop_reason,
         "keys_received": sorted(report.keys_received),
         "rejected": dict(report.rejected),
+        "cpu_s": time.process_time(),
     }
     print(json.dumps(summary), flush=True)
     return 0 if report.stop_reason == "end of run" else 1

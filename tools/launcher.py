@@ -178,10 +178,16 @@ def _signal_group(popen: subprocess.Popen, sig: int) -> None:
 def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float) -> RunResult:
     path = out / "metrics.json"
     metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
-    pids = {c.role: c for c in children}
+    cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p}
+    cpu.update(_agent_cpu(out, children))
+    cpu["launcher"] = time.process_time()
     metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
-        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in pids.values()
+        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in children
     ]
+    for p in metrics["processes"]:
+        if p["role"] in cpu:
+            p["cpu_s"] = cpu[p["role"]]
+            p["cpu_share_of_wall"] = cpu[p["role"]] / wall
     metrics["wall_s"] = wall
     metrics["speedup_over_realtime"] = scenario.duration / wall
     metrics["clock"] = scenario.clock
@@ -190,3 +196,15 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
         metrics["failure"] = failure
     path.write_text(json.dumps(metrics, indent=1))
     return RunResult(ok=not failure, out=out, metrics=metrics, failure=failure, children=children)
+
+
+def _agent_cpu(out: Path, children: list[Child]) -> dict[str, float]:
+    """CPU seconds each agent reported in its final summary line (agents that finished)."""
+    cpu = {}
+    for c in children:
+        if c.role.startswith("agent "):
+            try:
+                cpu[c.role] = json.loads((out / "logs" / f"{c.role.replace(' ', '_')}.out").read_text())["cpu_s"]
+            except (OSError, ValueError, KeyError):
+                continue
+    return cpu

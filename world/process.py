@@ -164,7 +164,7 @@ def run_world(
         "ticks_per_s": scenario.ticks / loop_s,
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
-        "processes": [{"role": "world", "pid": os.getpid()}]
+        "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }
     return write_results(out, scenario, recorder, extra)

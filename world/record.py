@@ -38,7 +38,9 @@ def prepare_run_folder(out: Path, scenario: Scenario, run_id: str, clock: str) -
     """Create ``out`` and write the scenario as run; returns it with explicit poses."""
     out.mkdir(parents=True, exist_ok=True)
     as_run = scenario.with_poses(scenario.resolved_initial_poses())
-    (out / "scenario.toml").write_text(scenario_to_toml(as_run))
+    versions = ", ".join(f"{k} {v}" for k, v in package_versions().items())
+    header = f"# scenario as run {run_id} ({clock}); seed {scenario.seed}; {versions}\n"
+    (out / "scenario.toml").write_text(header + scenario_to_toml(as_run))
     info = {
         "run_id": run_id,
         "scenario": scenario.name,
