@@ -101,7 +101,11 @@ def run_agent(
             report.rejected["sender"] += 1
             return None
         if kind is Kind.ESTIMATE:
-            if tick >= report.ticks:
+            if tick < report.ticks:
+                report.rejected["stale"] += 1
+            elif tick in estimates[source]:
+                report.rejected["duplicate"] += 1  # the first copy of a tick wins
+            else:
                 estimates[source][tick] = body
             return None
         if kind is Kind.STOP:

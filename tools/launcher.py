@@ -73,19 +73,21 @@ def launch_run(
     *,
     run_id: str | None = None,
     on_status: Callable[[dict], None] | None = None,
+    port: int | None = None,
     python: str = sys.executable,
 ) -> RunResult:
     """Run ``scenario`` distributed on loopback; returns when every process has ended.
 
     ``scenario_source`` is what the world process loads (a built-in name or a path); the
-    world applies ``scenario.seed`` to it.
+    world applies ``scenario.seed`` to it. ``port`` is the world's TCP port on 127.0.0.1
+    (default: a free one).
     """
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     (out / "agents").mkdir(exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    port = free_port()
+    port = port or free_port()
     world_ep = f"tcp/127.0.0.1:{port}"
     me = str(os.getpid())
     start = time.perf_counter()
@@ -179,7 +181,14 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
     path = out / "metrics.json"
     metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
     cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p}
-    cpu.update(_agent_cpu(out, children))
+    summaries = _agent_summaries(out, children)
+    cpu.update({role: s["cpu_s"] for role, s in summaries.items()})
+    rejected = {"world": metrics.get("rejected_messages", {})} | {role: s["rejected"] for role, s in summaries.items()}
+    total: dict[str, int] = {}
+    for counts in rejected.values():
+        for reason, count in counts.items():
+            total[reason] = total.get(reason, 0) + count
+    metrics["rejected_messages"] = rejected | {"total": total}
     cpu["launcher"] = time.process_time()
     metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
         {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in children
@@ -198,13 +207,13 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
     return RunResult(ok=not failure, out=out, metrics=metrics, failure=failure, children=children)
 
 
-def _agent_cpu(out: Path, children: list[Child]) -> dict[str, float]:
-    """CPU seconds each agent reported in its final summary line (agents that finished)."""
-    cpu = {}
+def _agent_summaries(out: Path, children: list[Child]) -> dict[str, dict]:
+    """The final summary line of every agent that finished (CPU time, rejected messages)."""
+    found = {}
     for c in children:
         if c.role.startswith("agent "):
             try:
-                cpu[c.role] = json.loads((out / "logs" / f"{c.role.replace(' ', '_')}.out").read_text())["cpu_s"]
-            except (OSError, ValueError, KeyError):
+                found[c.role] = json.loads((out / "logs" / f"{c.role.replace(' ', '_')}.out").read_text())
+            except (OSError, ValueError):
                 continue
-    return cpu
+    return found

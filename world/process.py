@@ -132,7 +132,10 @@ def run_world(
                     continue
                 kind, sender, msg_tick, body = msg
                 if kind is Kind.COMMAND and msg_tick == tick:
-                    commands[sender] = body
+                    if sender in commands:
+                        rejected["duplicate"] += 1  # the first copy of a tick wins
+                    else:
+                        commands[sender] = body
             ordered = [commands[i] for i in agent_ids]
             commands = {}
             inputs = world.inputs_of(ordered)
