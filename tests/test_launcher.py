@@ -123,3 +123,62 @@ def test_bad_agent_config_is_reported(paper, tmp_path, monkeypatch):
     assert result.failure.startswith("agent 2 (pid")
     assert "cannot load config" in result.failure
     assert project_processes() == []
+
+
+def test_two_concurrent_runs_do_not_hear_each_other(paper, tmp_path):
+    """Two runs at once (different run ids, one machine) equal each run alone."""
+    import threading
+
+    scenarios = {name: shortened(paper, 6.0).with_seed(seed) for name, seed in (("a", 11), ("b", 12))}
+    results = {}
+
+    def go(name):
+        source = tmp_path / f"{name}.toml"
+        source.write_text(scenario_to_toml(scenarios[name]))
+        results[name] = launch_run(scenarios[name], str(source), tmp_path / name)
+
+    threads = [threading.Thread(target=go, args=(name,)) for name in scenarios]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for name, scenario in scenarios.items():
+        assert results[name].ok, results[name].failure
+        assert results[name].metrics["rejected_messages"]["total"] == {}
+        run_reference(scenario, tmp_path / f"{name}-alone")
+        assert_same_series(tmp_path / name, tmp_path / f"{name}-alone")
+    assert results["a"].metrics["run_id"] != results["b"].metrics["run_id"]
+
+
+def test_sigterm_to_the_launcher_leaves_nothing(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from tests.test_cli import SHORT, ZFLOCK, children_of
+
+    long_run = tmp_path / "long.toml"
+    long_run.write_text(SHORT.read_text().replace("duration = 2.0", "duration = 600.0"))
+    proc = subprocess.Popen([ZFLOCK, "run", str(long_run), "--out", str(tmp_path / "run")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run" / "log.msgpack").exists() or (tmp_path / "run" / "log.msgpack").stat().st_size == 0:
+            assert time.monotonic() < deadline, "the run never started ticking"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        kids = children_of(proc.pid)
+        assert len(kids) == 6
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1 and "interrupted" in err
+    assert project_processes() == []
+    # the raw log is readable up to what was flushed (about once a second)
+    import msgpack
+
+    with open(tmp_path / "run" / "log.msgpack", "rb") as f:
+        records = list(msgpack.Unpacker(f))
+    assert records and [r["tick"] for r in records] == list(range(len(records)))
