@@ -1,0 +1,528 @@
+"""Seeing a finished run: paper-style figures, a summary table, an animation.
+
+Everything is drawn from the run folder alone (``series.npz``, ``metrics.json``,
+``run.json``), so a figure can be regenerated from any run, also a failed one (its series
+stop at the last recorded tick).
+
+Figures, written into the run folder:
+
+``paths.png``
+    Trajectories of every agent and of the centroid, the formation (oriented unicycle
+    glyphs and graph edges) at t = 0 and at the end, and the desired centroid path (v0
+    integrated from the initial centroid): the paper's Fig. 2. A target run (series
+    ``target``) shows the target's path and the followers' hull at the end instead.
+``errors.png``
+    e_ij(t) per edge, theta~_i(t) and ||v^_i - v0|| per agent on one time axis: the paper's
+    Fig. 3.
+``faults.png``, ``realtime.png``
+    Per-link deliveries and message ages, loop jitter and missed deadlines. Runs carry no
+    such data yet (fault injection and the realtime clock do not record it), so these are
+    reported as skipped with the reason.
+
+matplotlib (the ``plots`` extra) is imported only when a figure is drawn.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.console import Console, Group
+from rich.table import Table
+from rich.text import Text
+
+DPI = 200
+PAPER_FONT_PT = 8
+GLYPH_FRACTION = 0.035  # glyph length as a fraction of the plotted extent: visible, not cluttering
+MAX_LEGEND_ENTRIES = 10
+ANIMATION_FPS = 15
+ANIMATION_MAX_S = 20.0  # longer runs play faster than real time so a GIF stays small
+
+
+class ReportError(RuntimeError):
+    """The report cannot be made; the message is one line saying why."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """A run folder as read back.
+
+    Attributes
+    ----------
+    series : dict of str to ndarray
+        Contents of ``series.npz``: ``t`` (T,) s, ``poses`` (T, N, 3) [m, m, rad], ``edges``
+        (a, 2) 1-based, ``distance_errors`` (T, a) m, ``heading_errors`` (T, N) rad,
+        ``observer_errors`` (T, N, 2) m/s, ``v0`` (T, 2) m/s, and the others the recorder
+        writes.
+    metrics : dict
+        ``metrics.json``.
+    info : dict
+        ``run.json`` (empty when the file is missing).
+    scenario : dict
+        ``scenario.toml`` as parsed TOML (empty when the file is missing).
+    """
+
+    folder: Path
+    series: dict[str, np.ndarray]
+    metrics: dict
+    info: dict
+    scenario: dict
+
+    @property
+    def title(self) -> str:
+        name = self.metrics.get("scenario") or self.info.get("scenario") or self.folder.name
+        seed = self.info.get("seed")
+        return f"{name}, seed {seed}" if seed is not None else str(name)
+
+    @property
+    def n(self) -> int:
+        return self.series["poses"].shape[1]
+
+    def agent_label(self, agent: int) -> str:
+        """``agent k``, marked when it is one of the agents that know v0 (1-based ``agent``)."""
+        pinned = self.scenario.get("v0", {}).get("known_by", [])
+        return f"agent {agent}" + (" (knows $v_0$)" if agent in pinned else "")
+
+
+@dataclass
+class Report:
+    """What :func:`write_report` did: files written and figures skipped with the reason."""
+
+    written: list[Path] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+
+
+def load_run(folder: Path) -> Run:
+    """Read a run folder; raise :class:`ReportError` if it is not one."""
+    folder = Path(folder)
+    path = folder / "series.npz"
+    if not path.is_file():
+        raise ReportError(f"{folder}: not a run folder (no series.npz)")
+    with np.load(path) as data:
+        series = {k: data[k] for k in data.files}
+    if series["t"].size == 0:
+        raise ReportError(f"{folder}: the run recorded no tick")
+    return Run(
+        folder,
+        series,
+        _read(folder / "metrics.json", json.loads),
+        _read(folder / "run.json", json.loads),
+        _read(folder / "scenario.toml", tomllib.loads),
+    )
+
+
+def _read(path: Path, parse) -> dict:
+    """``parse`` of the file's text; {} when the file is missing (runs written by hand)."""
+    try:
+        return parse(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        raise ReportError(f"{path}: unreadable: {exc}")
+
+
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend, or a one-line ReportError."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise ReportError("matplotlib is not installed; figures need the plots extra: pip install 'zflock[plots]'")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _style():
+    """rc settings for figures printed at paper size (one column is about 3.5 in)."""
+    return {
+        "font.size": PAPER_FONT_PT,
+        "axes.titlesize": PAPER_FONT_PT + 1,
+        "axes.labelsize": PAPER_FONT_PT,
+        "legend.fontsize": PAPER_FONT_PT - 1,
+        "xtick.labelsize": PAPER_FONT_PT - 1,
+        "ytick.labelsize": PAPER_FONT_PT - 1,
+        "lines.linewidth": 1.0,
+        "axes.grid": True,
+        "grid.alpha": 0.3,
+        "grid.linewidth": 0.5,
+        "legend.frameon": False,
+        "savefig.dpi": DPI,
+    }
+
+
+def agent_colors(n: int) -> list:
+    """One colour per agent, the same in every figure: tab10, or a continuous map past 10."""
+    import matplotlib
+
+    if n <= 10:
+        return [matplotlib.colormaps["tab10"](i) for i in range(n)]
+    return [matplotlib.colormaps["turbo"](x) for x in np.linspace(0.05, 0.95, n)]
+
+
+def desired_centroid_path(t: np.ndarray, v0: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Where the centroid should be if it moved at v0 from ``start``.
+
+    Parameters
+    ----------
+    t : (T,) s
+    v0 : (T, 2) m/s, world frame
+    start : (2,) m, the initial centroid
+
+    Returns
+    -------
+    (T, 2) m, trapezoidal integral of v0 from ``start``.
+    """
+    steps = 0.5 * (v0[1:] + v0[:-1]) * np.diff(t)[:, None]
+    return start + np.vstack([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+
+
+def glyph(pose: np.ndarray, length: float) -> np.ndarray:
+    """Corners (3, 2) m of a unicycle glyph: a triangle pointing along the heading.
+
+    ``pose`` is [x m, y m, theta rad]; the centre of the triangle is at (x, y).
+    """
+    body = np.array([[0.6, 0.0], [-0.4, 0.35], [-0.4, -0.35]]) * length
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return body @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+def _edge_label(i: int, j: int, sep: str) -> str:
+    return f"$e_{{{i}{sep}{j}}}$"
+
+
+def _draw_formation(ax, poses: np.ndarray, edges: np.ndarray, colors, length: float, filled: bool, zorder: int):
+    """Graph edges and glyphs of one snapshot; ``edges`` (a, 2) 1-based."""
+    from matplotlib.patches import Polygon
+
+    for i, j in edges - 1:
+        ax.plot(*poses[[i, j], :2].T, color="0.35", lw=0.7, ls="-" if filled else (0, (2, 1.5)), zorder=zorder)
+    for k, pose in enumerate(poses):
+        face = colors[k] if filled else "white"
+        ax.add_patch(Polygon(glyph(pose, length), closed=True, fc=face, ec=colors[k], lw=0.9, zorder=zorder + 1))
+
+
+def plot_paths(run: Run, path: Path) -> Path:
+    """Write ``paths.png``-style figure of ``run`` to ``path`` (see the module docstring)."""
+    plt = pyplot()
+    s = run.series
+    poses, t, edges = s["poses"], s["t"], s["edges"]
+    n = run.n
+    colors = agent_colors(n)
+    centroid = poses[:, :, :2].mean(axis=1)
+    target = s.get("target")
+    desired = None if target is not None or "v0" not in s else desired_centroid_path(t, s["v0"], centroid[0])
+    extent = np.vstack([poses[:, :, :2].reshape(-1, 2)] + [x for x in (target, desired) if x is not None])
+    span = float(np.ptp(extent, axis=0).max()) or 1.0
+    length = GLYPH_FRACTION * span
+
+    with plt.rc_context(_style()):
+        fig, ax = plt.subplots(figsize=(3.6, 4.5), layout="constrained")
+        for k in range(n):
+            label = run.agent_label(k + 1) if n <= MAX_LEGEND_ENTRIES else None
+            ax.plot(*poses[:, k, :2].T, color=colors[k], lw=0.7, alpha=0.6, label=label)
+        if desired is not None:
+            ax.plot(*desired.T, color="0.2", ls=(0, (4, 2)), lw=1.0, label="desired centroid path")
+        ax.plot(*centroid.T, color="black", lw=1.4, label="centroid")
+        if target is not None:
+            _draw_target(ax, poses[-1], target)
+        _draw_formation(ax, poses[0], edges, colors, length, filled=False, zorder=3)
+        _draw_formation(ax, poses[-1], edges, colors, length, filled=True, zorder=5)
+        for k in (0, -1):
+            ax.plot(*centroid[k], marker="+", color="black", ms=6, mew=1.2, zorder=7)
+        # Proxies: the snapshots are told apart by glyph fill and edge style, explained once.
+        ax.plot([], [], color="0.35", lw=0.7, ls=(0, (2, 1.5)), marker="^", mfc="white", mec="0.2", label=f"formation, t = {t[0]:g} s")
+        ax.plot([], [], color="0.35", lw=0.7, marker="^", mfc="0.2", mec="0.2", label=f"formation, t = {t[-1]:g} s")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{run.title}: paths")
+        fig.legend(loc="outside lower center", ncol=2, handlelength=2.2, columnspacing=1.2)
+        fig.savefig(path)
+        plt.close(fig)
+    return path
+
+
+def _draw_target(ax, final_poses: np.ndarray, target: np.ndarray) -> None:
+    """Target path (T, 2) m and the hull of the followers (agents 1..N-1) at the end."""
+    from matplotlib.patches import Polygon
+
+    ax.plot(*target.T, color="crimson", lw=1.2, ls=(0, (1, 1)), label="target")
+    ax.plot(*target[-1], marker="*", color="crimson", ms=8, zorder=7)
+    hull = convex_hull(final_poses[:-1, :2])
+    ax.add_patch(Polygon(hull, closed=True, fc="crimson", alpha=0.08, ec="crimson", lw=0.6, label="followers' hull (end)"))
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Vertices (h, 2) of the convex hull of ``points`` (m, 2), counter-clockwise."""
+    pts = sorted(map(tuple, np.asarray(points, dtype=float)))
+
+    def half(seq):
+        out: list[tuple[float, float]] = []
+        for p in seq:
+            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(half(pts) + half(reversed(pts)))
+
+
+def plot_errors(run: Run, path: Path) -> Path:
+    """Write the three-panel error figure of ``run`` to ``path`` (see the module docstring)."""
+    plt = pyplot()
+    s = run.series
+    t, edges = s["t"], s["edges"]
+    colors = agent_colors(run.n)
+    sep = "," if edges.max() >= 10 else ""
+    tol = run.metrics.get("tolerance_m")
+    settle = run.metrics.get("settle_time_s")
+    agents = [run.agent_label(k + 1) for k in range(run.n)]
+    panels = [
+        (s["distance_errors"], [_edge_label(i, j, sep) for i, j in edges], r"$e_{ij}$ [m]", None),
+        (s["heading_errors"], agents, r"$\tilde\theta_i$ [rad]", colors),
+        (np.linalg.norm(s["observer_errors"], axis=-1), agents, r"$\|\hat v_i - v_0\|$ [m/s]", colors),
+    ]
+    with plt.rc_context(_style()):
+        fig, axes = plt.subplots(3, 1, figsize=(4.6, 5.2), sharex=True, layout="constrained")
+        for ax, (values, labels, ylabel, cols) in zip(axes, panels):
+            show_legend = len(labels) <= MAX_LEGEND_ENTRIES
+            for k in range(values.shape[1]):
+                ax.plot(t, values[:, k], color=None if cols is None else cols[k], lw=0.8,
+                        label=labels[k] if show_legend else None)
+            ax.set_ylabel(ylabel)
+            if settle is not None:
+                ax.axvline(settle, color="0.4", ls=":", lw=0.9)
+            if show_legend:
+                ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), handlelength=1.5, borderaxespad=0.0)
+        if tol is not None:
+            axes[0].axhspan(-tol, tol, color="0.5", alpha=0.15, lw=0, zorder=0)
+        if settle is not None:
+            axes[0].annotate(f"settled at {settle:.1f} s\n(|e| < {tol * 1000:g} mm)", (settle, 1.0), xycoords=("data", "axes fraction"),
+                             xytext=(3, -3), textcoords="offset points", ha="left", va="top", fontsize=PAPER_FONT_PT - 1, color="0.3")
+        axes[-1].set_xlabel("t [s]")
+        axes[-1].set_xlim(t[0], t[-1])
+        axes[0].set_title(f"{run.title}: errors")
+        fig.align_ylabels(axes)
+        fig.savefig(path)
+        plt.close(fig)
+    return path
+
+
+def _faults_skip(run: Run) -> str:
+    if "faults" not in run.metrics:
+        return "the run has no fault data"
+    return "the run's fault section has no per-link time series to draw"
+
+
+def _realtime_skip(run: Run) -> str:
+    clock = run.metrics.get("clock") or run.info.get("clock", "unknown")
+    if clock != "realtime":
+        return f"not a realtime run (clock: {clock})"
+    return "the run has no loop-timing series to draw"
+
+
+def write_report(run: Run, animate: bool = False) -> Report:
+    """Draw every figure ``run`` supports into its folder; optionally the animation too."""
+    report = Report()
+    report.written.append(plot_paths(run, run.folder / "paths.png"))
+    report.written.append(plot_errors(run, run.folder / "errors.png"))
+    report.skipped.append(("faults.png", _faults_skip(run)))
+    report.skipped.append(("realtime.png", _realtime_skip(run)))
+    if animate:
+        movie, reason = write_animation(run)
+        if movie is None:
+            report.skipped.append(("animation", reason))
+        else:
+            report.written.append(movie)
+    return report
+
+
+def animation_writer(plt):
+    """(writer class, suffix) for the best available encoder: ffmpeg MP4, else pillow GIF.
+
+    Returns ``(None, reason)`` when neither is available.
+    """
+    from matplotlib import animation
+
+    if animation.writers.is_available("ffmpeg"):
+        return animation.FFMpegWriter, ".mp4"
+    if animation.writers.is_available("pillow"):
+        return animation.PillowWriter, ".gif"
+    return None, "neither ffmpeg (MP4) nor pillow (GIF) is available: install ffmpeg or pillow"
+
+
+def write_animation(run: Run) -> tuple[Path | None, str]:
+    """Write ``run.mp4`` (ffmpeg) or ``run.gif`` (pillow) into the run folder.
+
+    Returns
+    -------
+    (path, "") when written, (None, reason) when no encoder is available.
+    """
+    plt = pyplot()
+    writer_cls, suffix = animation_writer(plt)
+    if writer_cls is None:
+        return None, suffix
+    from matplotlib import animation
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    s = run.series
+    poses, t, edges = s["poses"], s["t"], s["edges"] - 1
+    n = run.n
+    colors = agent_colors(n)
+    centroid = poses[:, :, :2].mean(axis=1)
+    duration = float(t[-1] - t[0])
+    speed = max(1.0, duration / ANIMATION_MAX_S)
+    frames = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], speed / ANIMATION_FPS)).clip(0, t.size - 1))
+    frames = np.append(frames, t.size - 1) if frames[-1] != t.size - 1 else frames
+    extent = poses[:, :, :2].reshape(-1, 2)
+    lo, hi = extent.min(axis=0), extent.max(axis=0)
+    span = float((hi - lo).max()) or 1.0
+    length = GLYPH_FRACTION * span
+    pad = 0.08 * span
+
+    with plt.rc_context(_style() | {"savefig.dpi": 100, "font.size": 10}):
+        fig, ax = plt.subplots(figsize=(5.5, 5.5), layout="constrained")
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(run.title)
+        if "v0" in s and "target" not in s:
+            ax.plot(*desired_centroid_path(t, s["v0"], centroid[0]).T, color="0.6", ls=(0, (4, 2)), lw=0.8)
+        trails = [ax.plot([], [], color=colors[k], lw=0.8, alpha=0.6)[0] for k in range(n)]
+        (centre,) = ax.plot([], [], color="black", lw=1.2)
+        links = ax.add_collection(LineCollection([], colors="0.35", lw=0.8))
+        bodies = ax.add_collection(PolyCollection([], facecolors=colors, edgecolors=colors))
+        clock = ax.text(0.02, 0.98, "", transform=ax.transAxes, ha="left", va="top")
+
+        def draw(k: int):
+            for a, line in enumerate(trails):
+                line.set_data(poses[: k + 1, a, 0], poses[: k + 1, a, 1])
+            centre.set_data(centroid[: k + 1, 0], centroid[: k + 1, 1])
+            links.set_segments(poses[k][edges][:, :, :2])
+            bodies.set_verts([glyph(p, length) for p in poses[k]])
+            clock.set_text(f"t = {t[k]:5.1f} s" + (f"  ({speed:.2g}x)" if speed > 1 else ""))
+            return [*trails, centre, links, bodies, clock]
+
+        movie = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
+        path = run.folder / f"run{suffix}"
+        movie.save(path, writer=writer_cls(fps=ANIMATION_FPS))
+        plt.close(fig)
+    return path, ""
+
+
+# --------------------------------------------------------------------------------------
+# The summary table
+
+SUMMARY_ROWS = [
+    ("clock", "clock", "{}"),
+    ("final max |e_ij| (edges)", "final_max_abs_distance_error_m", "{:.4g} m"),
+    ("final max |e_ij| (all pairs)", "final_max_abs_all_pairs_error_m", "{:.4g} m"),
+    ("final max |theta~|", "final_max_abs_heading_error_rad", "{:.4g} rad"),
+    ("final max |v^ - v0|", "final_max_observer_error_mps", "{:.4g} m/s"),
+    ("last 5 s max |v^ - v0|", "last_5s_max_observer_error_mps", "{:.4g} m/s"),
+    ("observer chatter floor alpha*dt", "observer_chatter_floor_mps", "{:.4g} m/s"),
+    ("settle time", "settle_time_s", "{:.2f} s"),
+    ("ticks", "ticks", "{}"),
+    ("ticks/s (lockstep loop)", "ticks_per_s", "{:.0f}"),
+    ("wall time", "wall_s", "{:.2f} s"),
+    ("speed-up over real time", "speedup_over_realtime", "{:.2f}x"),
+]
+
+
+def summary(metrics: dict, folder: Path) -> Group:
+    """A rich renderable of a run's metrics: a table, then notes (failure, flipped framework)."""
+    table = Table(title=f"{metrics.get('scenario', '')}: {folder}", show_header=False, box=None)
+    for label, key, fmt in SUMMARY_ROWS:
+        if key in metrics:
+            value = metrics[key]
+            table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
+    rejected = metrics.get("rejected_messages")
+    if rejected:
+        table.add_row("rejected messages", ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items())))
+    notes = []
+    if metrics.get("status") == "failed":
+        notes.append(Text(f"run failed: {metrics.get('failure', 'unknown reason')}", style="red"))
+    if metrics.get("flipped_framework"):
+        notes.append(Text(
+            "note: every edge length is right but some non-edge distance is not: the formation converged "
+            "to a flipped (ambiguous) framework, a reflection of part of p* (minimal rigidity allows it)."
+        ))
+    return Group(table, *notes)
+
+
+def print_report(report: Report, console: Console) -> None:
+    for path in report.written:
+        console.print(f"wrote {path}", markup=False)
+    for name, reason in report.skipped:
+        console.print(f"skipped {name}: {reason}", markup=False)
+
+
+# --------------------------------------------------------------------------------------
+# Commands (merged into the main app by tools/cli.py)
+
+report_app = typer.Typer()
+_console = Console(highlight=False)
+_err = Console(stderr=True, highlight=False)
+
+RunDir = Annotated[Path, typer.Argument(help="run folder (has series.npz and metrics.json)")]
+
+
+def report_or_exit(folder: Path, animate: bool = False, show_summary: bool = True) -> None:
+    """Report on ``folder`` and print what was done; exit 2 with one line on error."""
+    try:
+        run = load_run(folder)
+        if show_summary:
+            _console.print(summary(run.metrics, folder))
+        print_report(write_report(run, animate=animate), _console)
+    except ReportError as exc:
+        _err.print(f"error: {exc}", markup=False)
+        raise typer.Exit(2)
+
+
+@report_app.command("report")
+def report_command(
+    folder: RunDir,
+    animate: Annotated[bool, typer.Option("--animate", help="also write run.mp4 (ffmpeg) or run.gif (pillow)")] = False,
+) -> None:
+    """Draw a run's figures into its folder (paths.png, errors.png) and print its summary."""
+    report_or_exit(folder, animate)
+
+
+@report_app.command("export")
+def export_command(
+    folder: RunDir,
+    fmt: Annotated[str, typer.Option("--format", "-f", help="csv (a folder of CSV files), npz or mat (MATLAB, needs scipy)")] = "csv",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="where to write (default: inside the run folder)")] = None,
+) -> None:
+    """Export a run's series for other tools (MATLAB, spreadsheets, numpy)."""
+    from tools.export import ExportError, export_run
+
+    try:
+        path = export_run(folder, fmt, out)
+    except ExportError as exc:
+        _err.print(f"error: {exc}", markup=False)
+        raise typer.Exit(2)
+    _console.print(f"wrote {path}", markup=False)
+
+
+@report_app.command("view")
+def view_command(
+    connect: Annotated[str, typer.Option("--connect", help="Zenoh endpoint of the run, e.g. tcp/127.0.0.1:7447")],
+    run_id: Annotated[str, typer.Option("--run-id", help="the run's id (run.json: run_id)")],
+    mode: Annotated[str, typer.Option("--mode", help="Zenoh mode of this viewer: peer or client")] = "peer",
+) -> None:
+    """Watch a running run live over Zenoh (subscribes only: changes nothing). Ctrl-C to leave."""
+    from tools.live import attach
+
+    try:
+        attach(connect, run_id, mode=mode, console=_console)
+    except KeyboardInterrupt:
+        pass
