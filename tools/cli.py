@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -12,11 +13,13 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from tools.report import report_app, report_or_exit, summary
 from world.scenario import Scenario, ScenarioError, builtin_names, load_scenario
 
 DEFAULT_SCENARIO = "paper-flocking"
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed formation control over Zenoh.")
+app.add_typer(report_app)  # report, export, view
 console = Console(highlight=False)
 
 ScenarioArg = Annotated[
@@ -24,6 +27,7 @@ ScenarioArg = Annotated[
 ]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", "-o", help="run folder (default runs/<name>-<seed>)")]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="override the scenario's seed")]
+ReportOpt = Annotated[bool, typer.Option("--report", help="draw the run's figures at the end (zflock report)")]
 
 
 def _load(source: str, seed: int | None) -> Scenario:
@@ -60,31 +64,6 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
     console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
 
 
-def _summary(metrics: dict, out: Path) -> None:
-    table = Table(title=f"{metrics.get('scenario', '')}: {out}", show_header=False, box=None)
-    rows = [
-        ("final max |e_ij| (edges)", "final_max_abs_distance_error_m", "{:.4g} m"),
-        ("final max |e_ij| (all pairs)", "final_max_abs_all_pairs_error_m", "{:.4g} m"),
-        ("final max |theta~|", "final_max_abs_heading_error_rad", "{:.4g} rad"),
-        ("final max |v^ - v0|", "final_max_observer_error_mps", "{:.4g} m/s"),
-        ("settle time", "settle_time_s", "{:.2f} s"),
-        ("ticks", "ticks", "{}"),
-        ("ticks/s (lockstep loop)", "ticks_per_s", "{:.0f}"),
-        ("wall time", "wall_s", "{:.2f} s"),
-        ("speed-up over real time", "speedup_over_realtime", "{:.2f}x"),
-    ]
-    for label, key, fmt in rows:
-        if key in metrics:
-            value = metrics[key]
-            table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
-    console.print(table)
-    if metrics.get("flipped_framework"):
-        console.print(
-            "note: every edge length is right but some non-edge distance is not: the formation converged "
-            "to a flipped (ambiguous) framework, a reflection of part of p* (minimal rigidity allows it)."
-        )
-
-
 def _progress() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -102,6 +81,8 @@ def run(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    report: ReportOpt = False,
+    live: Annotated[bool, typer.Option("--live", help="show live errors, tick rate and process health")] = False,
 ) -> None:
     """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback."""
     from tools.launcher import launch_run
@@ -109,6 +90,26 @@ def run(
     s = _load(scenario, seed)
     folder = _out(out, s)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    with _status_display(s, live) as on_status:
+        result = launch_run(s, scenario, folder, on_status=on_status)
+    if not result.ok:
+        typer.echo(f"error: run failed: {result.failure}", err=True)
+        typer.echo(f"logs: {folder / 'logs'}", err=True)
+        raise typer.Exit(1)
+    console.print(summary(result.metrics, folder))
+    if report:
+        report_or_exit(folder, show_summary=False)
+
+
+@contextmanager
+def _status_display(s: Scenario, live: bool):
+    """The ``on_status`` callback of a run: the live panel, or a progress bar."""
+    if live:
+        from tools.live import live_view
+
+        with live_view(console, f"zflock run {s.name} ({s.n} agents + world)") as on_status:
+            yield on_status
+        return
     with _progress() as progress:
         task = progress.add_task(f"{s.name} ({s.n} agents + world)", total=s.ticks, info="starting")
 
@@ -119,12 +120,7 @@ def run(
             )
             progress.update(task, completed=status["tick"] + 1, info=info)
 
-        result = launch_run(s, scenario, folder, on_status=on_status)
-    if not result.ok:
-        typer.echo(f"error: run failed: {result.failure}", err=True)
-        typer.echo(f"logs: {folder / 'logs'}", err=True)
-        raise typer.Exit(1)
-    _summary(result.metrics, folder)
+        yield on_status
 
 
 @app.command()
@@ -132,6 +128,7 @@ def reference(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    report: ReportOpt = False,
 ) -> None:
     """Run a scenario in this one process with the same agent and world functions, no Zenoh."""
     from tools.reference import run_reference
@@ -141,7 +138,9 @@ def reference(
     with _progress() as progress:
         task = progress.add_task(f"{s.name} (reference)", total=s.ticks, info="")
         metrics, _ = run_reference(s, folder, progress=lambda tick, total: progress.update(task, completed=tick))
-    _summary(metrics, folder)
+    console.print(summary(metrics, folder))
+    if report:
+        report_or_exit(folder, show_summary=False)
 
 
 @app.command("scenarios")

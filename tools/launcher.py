@@ -80,7 +80,8 @@ def launch_run(
 
     ``scenario_source`` is what the world process loads (a built-in name or a path); the
     world applies ``scenario.seed`` to it. ``port`` is the world's TCP port on 127.0.0.1
-    (default: a free one).
+    (default: a free one). ``on_status`` gets each STATUS body of the world plus
+    ``processes`` (role -> state, see :func:`process_health`).
     """
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
@@ -139,7 +140,7 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
             if kind is Kind.STATUS and on_status is not None:
-                on_status(body)
+                on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
             pass
         for child in children:
@@ -154,6 +155,11 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
                 late = [c.role for c in children if c.popen.poll() is None]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
+
+
+def process_health(children: list[Child]) -> dict[str, str]:
+    """Role -> ``running`` or ``exited N`` for every child of the run."""
+    return {c.role: "running" if c.popen.poll() is None else f"exited {c.popen.returncode}" for c in children}
 
 
 def _end_all(children: list[Child]) -> None:

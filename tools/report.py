@@ -25,6 +25,8 @@ matplotlib (the ``plots`` extra) is imported only when a figure is drawn.
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +42,8 @@ DPI = 200
 PAPER_FONT_PT = 8
 GLYPH_FRACTION = 0.035  # glyph length as a fraction of the plotted extent: visible, not cluttering
 MAX_LEGEND_ENTRIES = 10
-ANIMATION_FPS = 15
+ANIMATION_FPS = 10  # GIF frame times are whole centiseconds: 10 fps is exact
+TRAIL_S = 5.0  # agents' trails in the animation: long enough to show motion, short enough to read
 ANIMATION_MAX_S = 20.0  # longer runs play faster than real time so a GIF stays small
 
 
@@ -138,15 +141,15 @@ def pyplot():
     return plt
 
 
-def _style():
+def _style(pt: float = PAPER_FONT_PT):
     """rc settings for figures printed at paper size (one column is about 3.5 in)."""
     return {
-        "font.size": PAPER_FONT_PT,
-        "axes.titlesize": PAPER_FONT_PT + 1,
-        "axes.labelsize": PAPER_FONT_PT,
-        "legend.fontsize": PAPER_FONT_PT - 1,
-        "xtick.labelsize": PAPER_FONT_PT - 1,
-        "ytick.labelsize": PAPER_FONT_PT - 1,
+        "font.size": pt,
+        "axes.titlesize": pt + 1,
+        "axes.labelsize": pt,
+        "legend.fontsize": pt - 1,
+        "xtick.labelsize": pt - 1,
+        "ytick.labelsize": pt - 1,
         "lines.linewidth": 1.0,
         "axes.grid": True,
         "grid.alpha": 0.3,
@@ -258,6 +261,11 @@ def _draw_target(ax, final_poses: np.ndarray, target: np.ndarray) -> None:
     ax.add_patch(Polygon(hull, closed=True, fc="crimson", alpha=0.08, ec="crimson", lw=0.6, label="followers' hull (end)"))
 
 
+def _turn(o, a, b) -> float:
+    """z of (a - o) x (b - o): > 0 for a left turn."""
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """Vertices (h, 2) of the convex hull of ``points`` (m, 2), counter-clockwise."""
     pts = sorted(map(tuple, np.asarray(points, dtype=float)))
@@ -265,7 +273,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     def half(seq):
         out: list[tuple[float, float]] = []
         for p in seq:
-            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+            while len(out) >= 2 and _turn(out[-2], out[-1], p) <= 0:
                 out.pop()
             out.append(p)
         return out[:-1]
@@ -343,32 +351,40 @@ def write_report(run: Run, animate: bool = False) -> Report:
     return report
 
 
-def animation_writer(plt):
-    """(writer class, suffix) for the best available encoder: ffmpeg MP4, else pillow GIF.
+def animation_encoder() -> tuple[str | None, str]:
+    """The best available encoder: ("mp4", ffmpeg's path), ("gif", ""), or (None, reason)."""
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg:
+        return "mp4", ffmpeg
+    try:
+        import PIL  # noqa: F401  (a matplotlib dependency, so normally present)
+    except ImportError:
+        return None, "neither ffmpeg (MP4) nor pillow (GIF) is available: install ffmpeg or pillow"
+    return "gif", ""
 
-    Returns ``(None, reason)`` when neither is available.
+
+def animation_frames(t: np.ndarray) -> tuple[np.ndarray, float]:
+    """Tick indices to show at ANIMATION_FPS, always ending on the last tick, and the speed-up.
+
+    Runs longer than ANIMATION_MAX_S play faster than real time, so a movie stays short.
     """
-    from matplotlib import animation
-
-    if animation.writers.is_available("ffmpeg"):
-        return animation.FFMpegWriter, ".mp4"
-    if animation.writers.is_available("pillow"):
-        return animation.PillowWriter, ".gif"
-    return None, "neither ffmpeg (MP4) nor pillow (GIF) is available: install ffmpeg or pillow"
+    speed = max(1.0, float(t[-1] - t[0]) / ANIMATION_MAX_S)
+    wanted = np.arange(t[0], t[-1], speed / ANIMATION_FPS)
+    frames = np.unique(np.append(np.searchsorted(t, wanted).clip(0, t.size - 1), t.size - 1))
+    return frames, speed
 
 
 def write_animation(run: Run) -> tuple[Path | None, str]:
-    """Write ``run.mp4`` (ffmpeg) or ``run.gif`` (pillow) into the run folder.
+    """Write ``run.mp4`` (ffmpeg) or ``run.gif`` (pillow) of the run into its folder.
 
     Returns
     -------
     (path, "") when written, (None, reason) when no encoder is available.
     """
     plt = pyplot()
-    writer_cls, suffix = animation_writer(plt)
-    if writer_cls is None:
-        return None, suffix
-    from matplotlib import animation
+    fmt, detail = animation_encoder()
+    if fmt is None:
+        return None, detail
     from matplotlib.collections import LineCollection, PolyCollection
 
     s = run.series
@@ -376,18 +392,15 @@ def write_animation(run: Run) -> tuple[Path | None, str]:
     n = run.n
     colors = agent_colors(n)
     centroid = poses[:, :, :2].mean(axis=1)
-    duration = float(t[-1] - t[0])
-    speed = max(1.0, duration / ANIMATION_MAX_S)
-    frames = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], speed / ANIMATION_FPS)).clip(0, t.size - 1))
-    frames = np.append(frames, t.size - 1) if frames[-1] != t.size - 1 else frames
+    frames, speed = animation_frames(t)
     extent = poses[:, :, :2].reshape(-1, 2)
     lo, hi = extent.min(axis=0), extent.max(axis=0)
     span = float((hi - lo).max()) or 1.0
     length = GLYPH_FRACTION * span
     pad = 0.08 * span
 
-    with plt.rc_context(_style() | {"savefig.dpi": 100, "font.size": 10}):
-        fig, ax = plt.subplots(figsize=(5.5, 5.5), layout="constrained")
+    with plt.rc_context(_style(pt=10)):
+        fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=100, layout="constrained")
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_aspect("equal")
@@ -396,26 +409,67 @@ def write_animation(run: Run) -> tuple[Path | None, str]:
         ax.set_title(run.title)
         if "v0" in s and "target" not in s:
             ax.plot(*desired_centroid_path(t, s["v0"], centroid[0]).T, color="0.6", ls=(0, (4, 2)), lw=0.8)
-        trails = [ax.plot([], [], color=colors[k], lw=0.8, alpha=0.6)[0] for k in range(n)]
-        (centre,) = ax.plot([], [], color="black", lw=1.2)
-        links = ax.add_collection(LineCollection([], colors="0.35", lw=0.8))
-        bodies = ax.add_collection(PolyCollection([], facecolors=colors, edgecolors=colors))
-        clock = ax.text(0.02, 0.98, "", transform=ax.transAxes, ha="left", va="top")
+        trails = [ax.plot([], [], color=colors[k], lw=0.8, animated=True)[0] for k in range(n)]
+        (centre,) = ax.plot([], [], color="black", lw=1.2, animated=True)
+        links = ax.add_collection(LineCollection([], colors="0.35", lw=0.8, animated=True))
+        bodies = ax.add_collection(PolyCollection([], facecolors=colors, edgecolors=colors, animated=True))
+        clock = ax.text(0.02, 0.98, "", transform=ax.transAxes, ha="left", va="top", animated=True)
+        moving = [*trails, centre, links, bodies, clock]
+        # Lay out and draw the still parts once, then blit only what moves: a full redraw
+        # per frame (what matplotlib.animation does when saving) is ten times slower.
+        fig.canvas.draw()
+        fig.set_layout_engine("none")
+        background = fig.canvas.copy_from_bbox(fig.bbox)
 
-        def draw(k: int):
+        def frame(k: int) -> np.ndarray:
+            fig.canvas.restore_region(background)
+            since = np.searchsorted(t, t[k] - TRAIL_S)
             for a, line in enumerate(trails):
-                line.set_data(poses[: k + 1, a, 0], poses[: k + 1, a, 1])
+                line.set_data(poses[since : k + 1, a, 0], poses[since : k + 1, a, 1])
             centre.set_data(centroid[: k + 1, 0], centroid[: k + 1, 1])
             links.set_segments(poses[k][edges][:, :, :2])
             bodies.set_verts([glyph(p, length) for p in poses[k]])
             clock.set_text(f"t = {t[k]:5.1f} s" + (f"  ({speed:.2g}x)" if speed > 1 else ""))
-            return [*trails, centre, links, bodies, clock]
+            for artist in moving:
+                ax.draw_artist(artist)
+            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
-        movie = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
-        path = run.folder / f"run{suffix}"
-        movie.save(path, writer=writer_cls(fps=ANIMATION_FPS))
+        path = run.folder / f"run.{fmt}"
+        if fmt == "mp4":
+            _encode_mp4(detail, path, (frame(k) for k in frames))
+        else:
+            _encode_gif(path, (frame(k) for k in frames))
         plt.close(fig)
     return path, ""
+
+
+def _encode_gif(path: Path, frames) -> None:
+    from PIL import Image
+
+    # Palette images are a quarter of the RGB size: a long run's frames fit in memory.
+    images = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.FASTOCTREE) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / ANIMATION_FPS), loop=0)
+
+
+def _encode_mp4(ffmpeg: str, path: Path, frames) -> None:
+    first = next(frames)
+    height, width = first.shape[:2]
+    command = [
+        ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
+        "-r", str(ANIMATION_FPS), "-i", "-",
+        # yuv420p plays everywhere but needs even sizes.
+        "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-pix_fmt", "yuv420p", "-c:v", "libx264", str(path),
+    ]
+    with subprocess.Popen(command, stdin=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+        try:
+            for f in (first, *frames):
+                proc.stdin.write(f.tobytes())
+        except BrokenPipeError:
+            pass
+        proc.stdin.close()
+        error = proc.stderr.read().decode(errors="replace").strip()
+    if proc.returncode != 0:
+        raise ReportError(f"ffmpeg failed: {error.splitlines()[-1] if error else f'exit code {proc.returncode}'}")
 
 
 # --------------------------------------------------------------------------------------
@@ -483,7 +537,7 @@ def report_or_exit(folder: Path, animate: bool = False, show_summary: bool = Tru
             _console.print(summary(run.metrics, folder))
         print_report(write_report(run, animate=animate), _console)
     except ReportError as exc:
-        _err.print(f"error: {exc}", markup=False)
+        _err.print(f"error: {exc}", markup=False, soft_wrap=True)
         raise typer.Exit(2)
 
 
@@ -508,7 +562,7 @@ def export_command(
     try:
         path = export_run(folder, fmt, out)
     except ExportError as exc:
-        _err.print(f"error: {exc}", markup=False)
+        _err.print(f"error: {exc}", markup=False, soft_wrap=True)
         raise typer.Exit(2)
     _console.print(f"wrote {path}", markup=False)
 
@@ -520,9 +574,14 @@ def view_command(
     mode: Annotated[str, typer.Option("--mode", help="Zenoh mode of this viewer: peer or client")] = "peer",
 ) -> None:
     """Watch a running run live over Zenoh (subscribes only: changes nothing). Ctrl-C to leave."""
+    import zenoh
+
     from tools.live import attach
 
     try:
         attach(connect, run_id, mode=mode, console=_console)
     except KeyboardInterrupt:
         pass
+    except (ValueError, zenoh.ZError) as exc:
+        _err.print(f"error: {exc}", markup=False, soft_wrap=True)
+        raise typer.Exit(2)
