@@ -90,8 +90,8 @@ def test_animation_is_a_gif_when_ffmpeg_is_missing(run_dir, monkeypatch, tmp_pat
     folder = tmp_path / "anim"
     shutil.copytree(run_dir, folder)
     monkeypatch.setattr(rp.shutil, "which", lambda name: None)
-    report = rp.write_report(rp.load_run(folder), animate=True)
-    assert folder / "run.gif" in report.written
+    path, reason = rp.write_animation(rp.load_run(folder))
+    assert (path, reason) == (folder / "run.gif", "")
     from PIL import Image
 
     with Image.open(folder / "run.gif") as gif:
@@ -120,9 +120,7 @@ def test_animation_is_skipped_with_a_message_when_no_encoder_exists(run_dir, mon
         fmt, reason = rp.animation_encoder()
     assert fmt is None and "ffmpeg" in reason and "pillow" in reason
     monkeypatch.setattr(rp, "animation_encoder", lambda: (None, reason))
-    report = rp.write_report(rp.load_run(run_dir), animate=True)
-    assert dict(report.skipped)["animation"] == reason
-    assert not any(p.suffix in (".gif", ".mp4") for p in report.written)
+    assert rp.write_animation(rp.load_run(run_dir)) == (None, reason)
 
 
 def test_missing_matplotlib_is_one_clear_line(run_dir, monkeypatch):

@@ -311,8 +311,11 @@ def plot_errors(run: Run, path: Path) -> Path:
         if tol is not None:
             axes[0].axhspan(-tol, tol, color="0.5", alpha=0.15, lw=0, zorder=0)
         if settle is not None:
+            # Text on the side of the line with more room, so it never runs into the legend.
+            left = settle > t[0] + 0.6 * (t[-1] - t[0])
             axes[0].annotate(f"settled at {settle:.1f} s\n(|e| < {tol * 1000:g} mm)", (settle, 1.0), xycoords=("data", "axes fraction"),
-                             xytext=(3, -3), textcoords="offset points", ha="left", va="top", fontsize=PAPER_FONT_PT - 1, color="0.3")
+                             xytext=(-3 if left else 3, -3), textcoords="offset points", ha="right" if left else "left", va="top",
+                             fontsize=PAPER_FONT_PT - 1, color="0.3")
         axes[-1].set_xlabel("t [s]")
         axes[-1].set_xlim(t[0], t[-1])
         axes[0].set_title(f"{run.title}: errors")
@@ -514,9 +517,9 @@ def summary(metrics: dict, folder: Path) -> Group:
 
 def print_report(report: Report, console: Console) -> None:
     for path in report.written:
-        console.print(f"wrote {path}", markup=False)
+        console.print(f"wrote {path}", markup=False, soft_wrap=True)
     for name, reason in report.skipped:
-        console.print(f"skipped {name}: {reason}", markup=False)
+        console.print(f"skipped {name}: {reason}", markup=False, soft_wrap=True)
 
 
 # --------------------------------------------------------------------------------------
@@ -564,7 +567,7 @@ def export_command(
     except ExportError as exc:
         _err.print(f"error: {exc}", markup=False, soft_wrap=True)
         raise typer.Exit(2)
-    _console.print(f"wrote {path}", markup=False)
+    _console.print(f"wrote {path}", markup=False, soft_wrap=True)
 
 
 @report_app.command("view")
