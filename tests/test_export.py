@@ -79,4 +79,4 @@ def test_mat_without_scipy_is_one_clear_line(run_dir, monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "scipy.io", None)
     result = CliRunner().invoke(app, ["export", str(run_dir), "--format", "mat", "--out", str(tmp_path / "x.mat")])
     assert result.exit_code == 2
-    assert result.output.strip() == "error: the mat format needs scipy, which is not installed: pip install scipy"
+    assert result.output.strip() == "error: the mat format needs scipy, which is not installed: pip install 'zflock[mat]'"

@@ -82,8 +82,10 @@ def test_a_target_run_draws_the_target_and_the_hull(run_dir, tmp_path):
     t = series["t"]
     series["target"] = np.column_stack([0.05 * t, 0.05 * np.sin(t)])
     np.savez(folder / "series.npz", **series)
-    path = rp.plot_paths(rp.load_run(folder), folder / "paths.png")
-    assert _png_size(path)[0] >= 600
+    run = rp.load_run(folder)
+    assert _png_size(rp.plot_paths(run, folder / "paths.png"))[0] >= 600
+    movie, _ = rp.write_animation(run)
+    assert movie is not None and movie.stat().st_size > 1000
 
 
 def test_animation_is_a_gif_when_ffmpeg_is_missing(run_dir, monkeypatch, tmp_path):

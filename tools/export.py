@@ -152,7 +152,7 @@ def _scipy_io():
     try:
         import scipy.io
     except ImportError:
-        raise ExportError("the mat format needs scipy, which is not installed: pip install scipy")
+        raise ExportError("the mat format needs scipy, which is not installed: pip install 'zflock[mat]'")
     return scipy.io
 
 

@@ -1,7 +1,7 @@
 """Seeing a finished run: paper-style figures, a summary table, an animation.
 
 Everything is drawn from the run folder alone (``series.npz``, ``metrics.json``,
-``run.json``), so a figure can be regenerated from any run, also a failed one (its series
+``run.json``, ``scenario.toml``), so a figure can be regenerated from any run, also a failed one (its series
 stop at the last recorded tick).
 
 Figures, written into the run folder:
@@ -211,7 +211,7 @@ def _draw_formation(ax, poses: np.ndarray, edges: np.ndarray, colors, length: fl
 
 
 def plot_paths(run: Run, path: Path) -> Path:
-    """Write ``paths.png``-style figure of ``run`` to ``path`` (see the module docstring)."""
+    """Draw the paths figure of ``run`` (see the module docstring) into the PNG ``path``."""
     plt = pyplot()
     s = run.series
     poses, t, edges = s["poses"], s["t"], s["edges"]
@@ -221,11 +221,16 @@ def plot_paths(run: Run, path: Path) -> Path:
     target = s.get("target")
     desired = None if target is not None or "v0" not in s else desired_centroid_path(t, s["v0"], centroid[0])
     extent = np.vstack([poses[:, :, :2].reshape(-1, 2)] + [x for x in (target, desired) if x is not None])
-    span = float(np.ptp(extent, axis=0).max()) or 1.0
+    width, height = np.ptp(extent, axis=0)
+    span = float(max(width, height)) or 1.0
     length = GLYPH_FRACTION * span
+    # The axes follow the data's aspect (a target run is long and flat), within bounds that
+    # keep a flocking run square and a very long run readable; legend rows add height.
+    aspect = float(np.clip(height / width, 0.4, 1.25)) if width > 0 else 1.0
+    entries = (n if n <= MAX_LEGEND_ENTRIES else 0) + 3 + (2 if target is not None else int(desired is not None))
 
     with plt.rc_context(_style()):
-        fig, ax = plt.subplots(figsize=(3.6, 4.5), layout="constrained")
+        fig, ax = plt.subplots(figsize=(3.6, 1.0 + 3.0 * aspect + 0.15 * -(-entries // 2)), layout="constrained")
         for k in range(n):
             label = run.agent_label(k + 1) if n <= MAX_LEGEND_ENTRIES else None
             ax.plot(*poses[:, k, :2].T, color=colors[k], lw=0.7, alpha=0.6, label=label)
@@ -282,7 +287,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
 
 
 def plot_errors(run: Run, path: Path) -> Path:
-    """Write the three-panel error figure of ``run`` to ``path`` (see the module docstring)."""
+    """Draw the three-panel errors figure of ``run`` (see the module docstring) into the PNG ``path``."""
     plt = pyplot()
     s = run.series
     t, edges = s["t"], s["edges"]
@@ -310,14 +315,15 @@ def plot_errors(run: Run, path: Path) -> Path:
                 ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), handlelength=1.5, borderaxespad=0.0)
         if tol is not None:
             axes[0].axhspan(-tol, tol, color="0.5", alpha=0.15, lw=0, zorder=0)
-        if settle is not None:
+        if settle is not None and tol is not None:
             # Text on the side of the line with more room, so it never runs into the legend.
             left = settle > t[0] + 0.6 * (t[-1] - t[0])
             axes[0].annotate(f"settled at {settle:.1f} s\n(|e| < {tol * 1000:g} mm)", (settle, 1.0), xycoords=("data", "axes fraction"),
                              xytext=(-3 if left else 3, -3), textcoords="offset points", ha="right" if left else "left", va="top",
                              fontsize=PAPER_FONT_PT - 1, color="0.3")
         axes[-1].set_xlabel("t [s]")
-        axes[-1].set_xlim(t[0], t[-1])
+        if t[-1] > t[0]:
+            axes[-1].set_xlim(t[0], t[-1])
         axes[0].set_title(f"{run.title}: errors")
         fig.align_ylabels(axes)
         fig.savefig(path)
@@ -396,7 +402,8 @@ def write_animation(run: Run) -> tuple[Path | None, str]:
     colors = agent_colors(n)
     centroid = poses[:, :, :2].mean(axis=1)
     frames, speed = animation_frames(t)
-    extent = poses[:, :, :2].reshape(-1, 2)
+    target = s.get("target")
+    extent = np.vstack([poses[:, :, :2].reshape(-1, 2)] + ([] if target is None else [target]))
     lo, hi = extent.min(axis=0), extent.max(axis=0)
     span = float((hi - lo).max()) or 1.0
     length = GLYPH_FRACTION * span
@@ -410,14 +417,17 @@ def write_animation(run: Run) -> tuple[Path | None, str]:
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_title(run.title)
-        if "v0" in s and "target" not in s:
+        if target is not None:
+            ax.plot(*target.T, color="crimson", lw=0.8, ls=(0, (1, 1)))
+        elif "v0" in s:
             ax.plot(*desired_centroid_path(t, s["v0"], centroid[0]).T, color="0.6", ls=(0, (4, 2)), lw=0.8)
+        (prey,) = ax.plot([], [], marker="*", color="crimson", ms=10, ls="none", animated=True)
         trails = [ax.plot([], [], color=colors[k], lw=0.8, animated=True)[0] for k in range(n)]
         (centre,) = ax.plot([], [], color="black", lw=1.2, animated=True)
         links = ax.add_collection(LineCollection([], colors="0.35", lw=0.8, animated=True))
         bodies = ax.add_collection(PolyCollection([], facecolors=colors, edgecolors=colors, animated=True))
         clock = ax.text(0.02, 0.98, "", transform=ax.transAxes, ha="left", va="top", animated=True)
-        moving = [*trails, centre, links, bodies, clock]
+        moving = [*trails, centre, links, bodies, clock] + ([] if target is None else [prey])
         # Lay out and draw the still parts once, then blit only what moves: a full redraw
         # per frame (what matplotlib.animation does when saving) is ten times slower.
         fig.canvas.draw()
@@ -432,6 +442,8 @@ def write_animation(run: Run) -> tuple[Path | None, str]:
             centre.set_data(centroid[: k + 1, 0], centroid[: k + 1, 1])
             links.set_segments(poses[k][edges][:, :, :2])
             bodies.set_verts([glyph(p, length) for p in poses[k]])
+            if target is not None:
+                prey.set_data(target[k : k + 1, 0], target[k : k + 1, 1])
             clock.set_text(f"t = {t[k]:5.1f} s" + (f"  ({speed:.2g}x)" if speed > 1 else ""))
             for artist in moving:
                 ax.draw_artist(artist)
@@ -516,6 +528,7 @@ def summary(metrics: dict, folder: Path) -> Group:
 
 
 def print_report(report: Report, console: Console) -> None:
+    """One line per file written and per figure skipped (with the reason)."""
     for path in report.written:
         console.print(f"wrote {path}", markup=False, soft_wrap=True)
     for name, reason in report.skipped:
