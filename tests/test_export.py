@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from runs import short_reference_run
+from tests.runs import short_reference_run
 from tools import export as ex
 from tools.cli import app
 

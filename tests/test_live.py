@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from agent.transport import MemoryBus, MemoryTransport
 from agent.wire import Codec, Keys
-from runs import short_reference_run
+from tests.runs import short_reference_run
 from tools import live
 from tools.cli import app
 

@@ -12,7 +12,7 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-from runs import short_reference_run
+from tests.runs import short_reference_run
 from tools import report as rp
 from tools.cli import app
 
@@ -146,6 +146,13 @@ def test_summary_shows_the_metrics(run_dir):
     text = console.export_text()
     assert f"{metrics['final_max_abs_distance_error_m']:.4g} m" in text
     assert "observer chatter floor" in text and "clock" in text
+
+
+def test_summary_counts_rejected_messages_over_all_processes(run_dir):
+    rejected = {"world": {"run id": 2}, "agent 1": {"run id": 1, "version": 3}, "total": {"run id": 3, "version": 3}}
+    console = Console(record=True, width=200)
+    console.print(rp.summary({"rejected_messages": rejected}, run_dir))
+    assert "rejected messages  run id: 3, version: 3" in console.export_text()
 
 
 def test_summary_of_a_failed_run_says_why(run_dir):

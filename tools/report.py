@@ -24,6 +24,7 @@ matplotlib (the ``plots`` extra) is imported only when a figure is drawn.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import subprocess
@@ -365,9 +366,8 @@ def animation_encoder() -> tuple[str | None, str]:
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg:
         return "mp4", ffmpeg
-    try:
-        import PIL  # noqa: F401  (a matplotlib dependency, so normally present)
-    except ImportError:
+    # pillow is a matplotlib dependency, so normally present.
+    if importlib.util.find_spec("PIL") is None:
         return None, "neither ffmpeg (MP4) nor pillow (GIF) is available: install ffmpeg or pillow"
     return "gif", ""
 
@@ -513,9 +513,11 @@ def summary(metrics: dict, folder: Path) -> Group:
         if key in metrics:
             value = metrics[key]
             table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
-    rejected = metrics.get("rejected_messages")
-    if rejected:
-        table.add_row("rejected messages", ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items())))
+    # Distributed runs aggregate per process under "total"; a world-only count is flat.
+    rejected = metrics.get("rejected_messages") or {}
+    counts = {k: v for k, v in rejected.get("total", rejected).items() if isinstance(v, int) and v}
+    if counts:
+        table.add_row("rejected messages", ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
     notes = []
     if metrics.get("status") == "failed":
         notes.append(Text(f"run failed: {metrics.get('failure', 'unknown reason')}", style="red"))
