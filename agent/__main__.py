@@ -10,7 +10,7 @@ import time
 import zenoh
 
 from agent.config import AgentConfig
-from agent.lifecycle import die_with_parent, end_on_signals
+from agent.lifecycle import die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.transport import ZenohTransport, zenoh_config
 
@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         "keys_received": sorted(report.keys_received),
         "rejected": dict(report.rejected),
         "cpu_s": time.process_time(),
+        "usage": process_usage(),  # peak RSS and CPU, read while this agent is still alive
     }
     print(json.dumps(summary), flush=True)
     return 0 if report.stop_reason == "end of run" else 1
