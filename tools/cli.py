@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from tools.bench import bench
 from tools.report import report_app, report_or_exit, summary
 from world.scenario import Scenario, ScenarioError, builtin_names, load_scenario
 
@@ -148,6 +149,9 @@ def list_scenarios() -> None:
     """List the built-in scenarios."""
     for name in builtin_names():
         console.print(name)
+
+
+app.command("bench")(bench)
 
 
 def _sigterm_as_interrupt(signum, frame):

@@ -1,0 +1,571 @@
+"""``zflock bench``: lockstep throughput side by side with its bare-Zenoh ceiling.
+
+In one invocation on one machine, for each N (generated triangulated-lattice scenarios,
+2N - 3 edges, see :mod:`tools.lattice`) and each repetition, back to back:
+
+- ceiling: the run's processes and lockstep message pattern with no control law
+  (:mod:`tools.ceiling`);
+- real: ``zflock run`` in lockstep (:func:`tools.launcher.launch_run`); ticks/s and the
+  start-up time to proven readiness come from the run's metrics.json, each agent's peak RSS
+  (VmHWM) from the summary it prints while still alive;
+- reference: the in-process reference (:func:`tools.reference.run_reference`).
+
+Then, per N, the control step's CPU time: :func:`agent.step.agent_step` timed with the
+calling thread's CPU clock on the inputs of a reference run of the same scenario, and, on
+the same messages, the wire codec's encode and decode. The table shows medians over
+``--repeat`` runs; the ratio real/ceiling is the median of the per-repetition ratios (each
+pair ran back to back, alternating which went first). ``--json`` writes everything,
+with the machine and the date. ``python tools/bench.py`` runs it as a script.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import shlex
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Callable, Optional
+
+if __package__ in (None, ""):  # run as a script: python tools/bench.py
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from tools.lattice import lattice_scenario
+
+SCHEMA = "zflock-bench/1"
+DEFAULT_NS = (5, 20, 50)
+DEFAULT_REPEAT = 3
+QUICK_TICKS = 40
+REALTIME_NA = "n/a (no realtime clock)"
+PROFILE_TOP = 15
+# what the profile summary adds up, per tick: name -> substrings of the function's label
+PROFILE_FOCUS = {
+    "agent_step": ("step.py", "(agent_step)"),
+    "receive (decode, bookkeeping)": ("process.py", "(receive)"),
+    "Codec.decode": ("wire.py", "(decode)"),
+    "Codec.estimate (encode)": ("wire.py", "(estimate)"),
+    "Codec.command (encode)": ("wire.py", "(command)"),
+    "Publisher.put": ("'put' of 'builtins.Publisher'",),
+    "SimpleQueue.get": ("'get' of '_queue.SimpleQueue'",),
+    "numpy.stack": ("shape_base.py", "(stack)"),
+}
+
+
+class BenchError(RuntimeError):
+    """A run of the benchmark failed; the message names it and where its logs are."""
+
+
+def default_ticks(n: int) -> int:
+    """Lockstep rounds per run: fewer for more agents, so that every run takes seconds."""
+    return int(min(300, max(100, 4000 // n)))
+
+
+# --------------------------------------------------------------------------------------
+# The machine
+
+
+def machine_info() -> dict:
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            model = next((ln.split(":", 1)[1].strip() for ln in cpuinfo if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": usable,
+        "cpu_model": model or platform.processor() or "unknown",
+        "python": platform.python_version(),
+        "python_implementation": platform.python_implementation(),
+        "platform": platform.platform(),
+        "host": platform.node(),
+    }
+
+
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+# --------------------------------------------------------------------------------------
+# CPU time of the control step and of the codec, on real inputs
+
+
+def _dist_us(samples_ns: list[int]) -> dict:
+    a = np.asarray(samples_ns, dtype=float) / 1000.0
+    return {
+        "median_us": float(np.median(a)),
+        "p99_us": float(np.percentile(a, 99)),
+        "mean_us": float(a.mean()),
+        "samples": int(a.size),
+    }
+
+
+def control_step_cpu(scenario) -> dict:
+    """Thread-CPU time of every ``agent_step`` call of an in-process run of ``scenario``,
+    of the world's own work per tick, and of packing and decoding every real message."""
+    from agent.step import agent_step, initial_state, outgoing_estimate
+    from agent.wire import Codec
+    from world.model import WorldModel
+    from world.record import Recorder
+
+    clock = time.thread_time_ns
+    world = WorldModel(scenario)
+    recorder = Recorder(world, None)
+    configs = [scenario.agent_config(i + 1, "bench") for i in range(scenario.n)]
+    neighbours = [np.array(c.neighbours) - 1 for c in configs]
+    codec = Codec("bench", configs[0].n_estimates)
+    step_ns: list[int] = []
+    world_ns: list[int] = []
+    encode: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
+    decode: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
+    size: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
+
+    def codec_cost(kind: str, pack: Callable, message) -> None:
+        t0 = clock()
+        payload = pack(message)
+        t1 = clock()
+        codec.decode(payload)
+        t2 = clock()
+        encode[kind].append(t1 - t0)
+        decode[kind].append(t2 - t1)
+        size[kind].append(len(payload))
+
+    states = messages = None
+    for tick in range(scenario.ticks):
+        t0 = clock()
+        sensings = world.sense_all(tick)
+        world_t = clock() - t0
+        if states is None:
+            states = [initial_state(c, s) for c, s in zip(configs, sensings)]
+            messages = [outgoing_estimate(c, st, 0) for c, st in zip(configs, states)]
+        results = []
+        for i, cfg in enumerate(configs):
+            nbr = [messages[j] for j in neighbours[i]]
+            estimates = np.stack([m.estimates for m in nbr])
+            velocities = np.stack([m.velocity for m in nbr])
+            t0 = clock()
+            result = agent_step(cfg, states[i], sensings[i], estimates, velocities)
+            step_ns.append(clock() - t0)
+            results.append(result)
+        for s, r in zip(sensings, results):
+            codec_cost("sense", codec.sense, s)
+            codec_cost("estimate", codec.estimate, r.estimate)
+            codec_cost("command", codec.command, r.command)
+        states = [r.state for r in results]
+        messages = [r.estimate for r in results]
+        commands = [r.command for r in results]
+        t0 = clock()
+        inputs = world.inputs_of(commands)
+        recorder.record(tick, commands, inputs)
+        world.advance(inputs)
+        world_ns.append(world_t + clock() - t0)
+    recorder.close()
+    return {
+        "agent_step": _dist_us(step_ns),
+        "world_tick": _dist_us(world_ns),
+        "codec": {
+            kind: {"encode": _dist_us(encode[kind]), "decode": _dist_us(decode[kind])} for kind in encode
+        },
+        "message_bytes": {kind: float(np.mean(v)) for kind, v in size.items()},
+        "clock": "time.thread_time_ns (CPU time of the calling thread)",
+    }
+
+
+# --------------------------------------------------------------------------------------
+# One repetition of each kind
+
+
+def _agent_summaries(logs: Path) -> list[dict]:
+    out = []
+    for path in sorted(logs.glob("agent_*.out")):
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+        if lines:
+            out.append(json.loads(lines[-1]))
+    return out
+
+
+def _peak_rss_mb(summaries: list[dict]) -> list[float]:
+    return [s["usage"]["vm_hwm_kb"] / 1024.0 for s in summaries if s.get("usage", {}).get("vm_hwm_kb")]
+
+
+def _agent_cpu_s(summaries: list[dict]) -> list[float]:
+    return [s["usage"]["cpu_user_s"] + s["usage"]["cpu_system_s"] for s in summaries if "usage" in s]
+
+
+def ceiling_once(scenario, source: Path, folder: Path) -> dict:
+    from tools.ceiling import CeilingError, run_ceiling
+
+    try:
+        r = run_ceiling(scenario, str(source), folder)
+    except CeilingError as exc:
+        raise BenchError(f"{exc} (logs: {folder / 'logs'})") from None
+    rss = _peak_rss_mb(r["agents"])
+    return {
+        "ticks_per_s": r["ticks_per_s"],
+        "ready_s": r["ready_s"],
+        "loop_wall_s": r["loop_wall_s"],
+        "wall_s": r["wall_s"],
+        "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
+        "agent_cpu_s": {"median": statistics.median(_agent_cpu_s(r["agents"]))},
+        "message_bytes": {
+            "sense": r["sense_bytes_per_tick"] / scenario.n,
+            "estimate": statistics.mean(a["estimate_bytes_per_tick"] for a in r["agents"]),
+            "command": r["command_bytes_per_tick"] / scenario.n,
+        },
+    }
+
+
+def real_once(scenario, source: Path, folder: Path, python: str = sys.executable) -> dict:
+    from tools.launcher import launch_run
+
+    result = launch_run(scenario, str(source), folder, python=python)
+    if not result.ok:
+        raise BenchError(f"run {folder}: {result.failure} (logs: {folder / 'logs'})")
+    m = result.metrics
+    summaries = _agent_summaries(folder / "logs")
+    rss = _peak_rss_mb(summaries)
+    if len(rss) != scenario.n:
+        raise BenchError(f"run {folder}: {len(rss)} of {scenario.n} agents reported their memory")
+    return {
+        "ticks_per_s": m["ticks_per_s"],
+        "ready_s": m["ready_s"],
+        "loop_wall_s": m["loop_wall_s"],
+        "wall_s": m["wall_s"],
+        "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
+        "agent_cpu_s": {"median": statistics.median(_agent_cpu_s(summaries))},
+    }
+
+
+def reference_once(scenario) -> dict:
+    from tools.reference import run_reference
+
+    metrics, _ = run_reference(scenario, None)
+    return {"ticks_per_s": scenario.ticks / metrics["wall_s"], "wall_s": metrics["wall_s"]}
+
+
+# --------------------------------------------------------------------------------------
+# Profile of one agent process
+
+
+def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None) -> dict:
+    """Run ``scenario`` for real with one agent's main loop (``run_agent``) under cProfile
+    (thread CPU clock); the functions that dominate it, per tick. ``agent`` defaults to the
+    one with the most neighbours."""
+    import pstats
+
+    if agent is None:
+        agent = 1 + max(range(scenario.n), key=lambda i: (len(scenario.neighbours(i)), -i))
+
+    folder.mkdir(parents=True, exist_ok=True)
+    stats_path = folder / f"agent_{agent}.prof"
+    wrapper = folder / "python"
+    py = shlex.quote(sys.executable)
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        f'case " $* " in *"/agents/agent_{agent}.json "*) '
+        f"exec {py} -m tools.cpuprof {shlex.quote(str(stats_path))} --within agent.process:run_agent \"$@\";; esac\n"
+        f'exec {py} "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    run = real_once(scenario, source, folder / "run", python=str(wrapper))
+    stats = pstats.Stats(str(stats_path))
+    ticks = scenario.ticks
+    total = stats.total_tt
+
+    def label(func) -> str:
+        path, line, name = func
+        if path == "~":
+            return name
+        parts = Path(path).parts
+        short = "/".join(parts[-2:]) if "site-packages" not in parts else "/".join(parts[parts.index("site-packages") + 1 :])
+        return f"{short}:{line}({name})"
+
+    rows = [
+        {
+            "function": label(func),
+            "calls": nc,
+            "tottime_s": tt,
+            "cumtime_s": ct,
+            "tottime_us_per_tick": tt / ticks * 1e6,
+            "cumtime_us_per_tick": ct / ticks * 1e6,
+        }
+        for func, (cc, nc, tt, ct, callers) in stats.stats.items()
+    ]
+    focus = {
+        name: sum(r["cumtime_us_per_tick"] for r in rows if all(part in r["function"] for part in parts))
+        for name, parts in PROFILE_FOCUS.items()
+    }
+    return {
+        "n": scenario.n,
+        "agent": agent,
+        "ticks": ticks,
+        "clock": "main thread CPU time (time.thread_time); waiting for messages does not count",
+        "main_thread_cpu_s": total,
+        "main_thread_cpu_us_per_tick": total / ticks * 1e6,
+        "run": run,
+        "cumtime_us_per_tick": focus,
+        "top_tottime": sorted(rows, key=lambda r: -r["tottime_s"])[:PROFILE_TOP],
+        "top_cumtime": sorted(rows, key=lambda r: -r["cumtime_s"])[:PROFILE_TOP],
+    }
+
+
+# --------------------------------------------------------------------------------------
+# The benchmark
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values))
+
+
+def _summary(runs: list[dict]) -> dict:
+    out = {"ticks_per_s": _median([r["ticks_per_s"] for r in runs])}
+    if "ready_s" in runs[0]:
+        out["ready_s"] = _median([r["ready_s"] for r in runs])
+        out["agent_peak_rss_mb"] = {
+            "median": _median([r["agent_peak_rss_mb"]["median"] for r in runs]),
+            "max": max(r["agent_peak_rss_mb"]["max"] for r in runs),
+        }
+    out["runs"] = runs
+    return out
+
+
+def run_bench(
+    ns: tuple[int, ...] = DEFAULT_NS,
+    *,
+    repeat: int = DEFAULT_REPEAT,
+    ticks: int | None = None,
+    quick: bool = False,
+    workdir: Path | None = None,
+    profile_n: int | None = None,
+    log: Callable[[str], None] = lambda line: None,
+) -> dict:
+    """Run the benchmark; returns the JSON-ready result.
+
+    ``ticks`` overrides :func:`default_ticks` for every N. Run folders go under ``workdir``
+    (kept), or under a temporary directory that is removed afterwards. ``profile_n`` adds a
+    profiled real run of that N (see :func:`profile_agent`).
+    """
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
+    started = time.perf_counter()
+    date = datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(timespec="seconds")
+    load_start = _load()
+    temporary = workdir is None
+    root = Path(tempfile.mkdtemp(prefix="zflock-bench-")) if temporary else workdir
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        scenarios = {}
+        for n in ns:
+            scenario, text = lattice_scenario(n, ticks=ticks or default_ticks(n))
+            source = root / f"lattice-{n}.toml"
+            source.write_text(text)
+            scenarios[n] = (scenario, source)
+        runs = {n: {"ceiling": [], "real": [], "reference": []} for n in ns}
+        for r in range(repeat):
+            for n in ns:
+                scenario, source = scenarios[n]
+                order = ("ceiling", "real") if r % 2 == 0 else ("real", "ceiling")
+                for kind in order:
+                    folder = root / f"{kind}-n{n}-r{r + 1}"
+                    once = ceiling_once if kind == "ceiling" else real_once
+                    runs[n][kind].append(once(scenario, source, folder))
+                runs[n]["reference"].append(reference_once(scenario))
+                c, x, f = (runs[n][k][-1]["ticks_per_s"] for k in ("ceiling", "real", "reference"))
+                log(
+                    f"repeat {r + 1}/{repeat}  N={n:<3d} ceiling {c:7.1f}  real {x:7.1f}  "
+                    f"reference {f:7.1f} ticks/s  (real/ceiling {x / c:.2f})"
+                )
+        results = []
+        for n in ns:
+            scenario, _ = scenarios[n]
+            log(f"control step CPU time, N={n}")
+            cpu = control_step_cpu(scenario)
+            ceiling, real = _summary(runs[n]["ceiling"]), _summary(runs[n]["real"])
+            paired = [x["ticks_per_s"] / c["ticks_per_s"] for x, c in zip(runs[n]["real"], runs[n]["ceiling"])]
+            degrees = [len(scenario.neighbours(i)) for i in range(n)]
+            results.append(
+                {
+                    "n": n,
+                    "edges": scenario.a,
+                    "ticks": scenario.ticks,
+                    "dt": scenario.dt,
+                    "neighbours": {"min": min(degrees), "max": max(degrees), "mean": float(np.mean(degrees))},
+                    "ceiling": ceiling,
+                    "real": real,
+                    "reference": _summary(runs[n]["reference"]),
+                    "real_over_ceiling": _median(paired),
+                    "real_over_ceiling_per_repeat": paired,
+                    "real_over_ceiling_of_medians": real["ticks_per_s"] / ceiling["ticks_per_s"],
+                    "control_step_cpu_us": cpu["agent_step"],
+                    "world_tick_cpu_us": cpu["world_tick"],
+                    "codec_cpu_us": cpu["codec"],
+                    "message_bytes": {"real": cpu["message_bytes"], "ceiling": runs[n]["ceiling"][0]["message_bytes"]},
+                    "startup_to_ready_s": real["ready_s"],
+                    "agent_peak_rss_mb": real["agent_peak_rss_mb"]["max"],
+                    "realtime_20hz": REALTIME_NA,
+                }
+            )
+        profile = None
+        if profile_n is not None:
+            scenario, source = scenarios.get(profile_n) or _lattice_file(root, profile_n, ticks)
+            log(f"profiling agent 1 of a real run, N={profile_n}")
+            profile = profile_agent(scenario, source, root / f"profile-n{profile_n}")
+    finally:
+        if temporary:
+            shutil.rmtree(root, ignore_errors=True)
+    return {
+        "schema": SCHEMA,
+        "date": date,
+        "machine": machine_info(),
+        "versions": _versions(),
+        "settings": {
+            "ns": list(ns),
+            "repeat": repeat,
+            "quick": quick,
+            "ticks": {str(n): scenarios[n][0].ticks for n in ns},
+            "statistic": f"median over {repeat} run(s) of each kind; real/ceiling is the median of the "
+            "per-repetition ratios (each pair back to back, alternating which ran first)",
+            "scenarios": "triangulated lattice, 2N - 3 edges, flocking, sign observer with compass, dt = 0.01 s",
+        },
+        "load_average": {"start": load_start, "end": _load()},
+        "results": results,
+        "realtime": {"largest_n_at_20hz_under_1pct_missed": REALTIME_NA},
+        "profile": profile,
+        "bench_wall_s": time.perf_counter() - started,
+    }
+
+
+def _lattice_file(root: Path, n: int, ticks: int | None):
+    scenario, text = lattice_scenario(n, ticks=ticks or default_ticks(n))
+    source = root / f"lattice-{n}.toml"
+    source.write_text(text)
+    return scenario, source
+
+
+def _versions() -> dict:
+    from world.record import package_versions
+
+    return package_versions()
+
+
+# --------------------------------------------------------------------------------------
+# Presentation
+
+
+def bench_table(result: dict) -> Table:
+    repeat = result["settings"]["repeat"]
+    m = result["machine"]
+    table = Table(
+        title=f"zflock bench: lockstep ticks/s, medians of {repeat} run{'s' if repeat > 1 else ''} each",
+        caption=(
+            f"{result['date']} | {m['cpu_model']}, {m['cpu_count']} CPUs | Python {m['python']} | "
+            f"load avg {result['load_average']['start']} -> {result['load_average']['end']}"
+        ),
+    )
+    for header in (
+        "N", "edges", "ticks", "ceiling\nticks/s", "real\nticks/s", "real/\nceiling", "reference\nticks/s",
+        "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready\ns", "realtime\n20 Hz",
+    ):
+        table.add_column(header, justify="right")
+    for r in result["results"]:
+        step = r["control_step_cpu_us"]
+        table.add_row(
+            str(r["n"]),
+            str(r["edges"]),
+            str(r["ticks"]),
+            f"{r['ceiling']['ticks_per_s']:.0f}",
+            f"{r['real']['ticks_per_s']:.0f}",
+            f"{r['real_over_ceiling']:.2f}",
+            f"{r['reference']['ticks_per_s']:.0f}",
+            f"{step['median_us']:.0f} / {step['p99_us']:.0f}",
+            f"{r['agent_peak_rss_mb']:.1f}",
+            f"{r['startup_to_ready_s']:.2f}",
+            r["realtime_20hz"],
+        )
+    return table
+
+
+def profile_table(profile: dict) -> Table:
+    table = Table(
+        title=(
+            f"agent {profile['agent']} of N={profile['n']}: main-thread CPU "
+            f"{profile['main_thread_cpu_us_per_tick']:.0f} us/tick (cProfile, own time)"
+        )
+    )
+    for header in ("function", "calls", "own us/tick", "cum us/tick"):
+        table.add_column(header, justify="left" if header == "function" else "right")
+    for row in profile["top_tottime"]:
+        table.add_row(
+            row["function"], str(row["calls"]), f"{row['tottime_us_per_tick']:.1f}", f"{row['cumtime_us_per_tick']:.1f}"
+        )
+    return table
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+
+
+def bench(
+    n: Annotated[
+        Optional[list[int]], typer.Option("--n", help="agent counts (repeatable; default 5, 20, 50; 5 with --quick)")
+    ] = None,
+    repeat: Annotated[
+        Optional[int], typer.Option("--repeat", min=1, help=f"runs of each kind per N, medians shown (default {DEFAULT_REPEAT}; 1 with --quick)")
+    ] = None,
+    ticks: Annotated[
+        Optional[int], typer.Option("--ticks", min=2, help=f"lockstep rounds per run (default by N: 300..100; {QUICK_TICKS} with --quick)")
+    ] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="CI-sized: N = 5, one repetition, short runs")] = False,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON here")] = None,
+    keep: Annotated[Optional[Path], typer.Option("--keep", help="keep every run folder under this directory")] = None,
+    profile: Annotated[
+        Optional[int], typer.Option("--profile", help="also profile agent 1 of a real run with this N (cProfile)")
+    ] = None,
+) -> None:
+    """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process reference."""
+    console = Console(highlight=False)
+    err = Console(stderr=True, highlight=False)
+    ns = tuple(n) if n else ((5,) if quick else DEFAULT_NS)
+    if any(x < 2 for x in ns):
+        err.print("error: --n: every N must be >= 2", markup=False)
+        raise typer.Exit(2)
+    repeat = repeat or (1 if quick else DEFAULT_REPEAT)
+    ticks = ticks or (QUICK_TICKS if quick else None)
+    err.print(f"benchmark: N = {', '.join(map(str, ns))}, {repeat} repetition(s)", markup=False)
+    try:
+        result = run_bench(
+            ns, repeat=repeat, ticks=ticks, quick=quick, workdir=keep, profile_n=profile,
+            log=lambda line: err.print(line, markup=False),
+        )
+    except BenchError as exc:
+        err.print(f"error: {exc}", markup=False)
+        raise typer.Exit(1)
+    console.print(bench_table(result))
+    if result["profile"]:
+        console.print(profile_table(result["profile"]))
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+        console.print(f"wrote {json_path}", markup=False)
+
+
+bench_app = typer.Typer(add_completion=False)
+bench_app.command()(bench)
+
+if __name__ == "__main__":
+    bench_app()

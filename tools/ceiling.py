@@ -1,0 +1,356 @@
+"""The bare ceiling: a run's processes and lockstep message pattern with no control law.
+
+One world process and one process per agent, started and connected exactly as
+:func:`tools.launcher.launch_run` does (peer Zenoh on loopback, the world listening, each
+agent connecting to it and listening on its own port), exchange per tick the messages of a
+real run with the same keys and sizes: SENSE world -> agent, ESTIMATE agent -> each graph
+neighbour, COMMAND agent -> world, tick k+1 only after every command of tick k. Messages are
+packed by :class:`agent.wire.Codec` (same envelope, same body shapes) and sent through
+:class:`agent.transport.ZenohTransport`; receivers read the envelope (msgpack) and nothing
+else. There is no world model, no recording, no body validation and no control step, so the
+tick rate it reaches is what the message pattern alone allows on this machine. Readiness is
+proven with the same HELLO / PROBE / READY handshake as a real run.
+
+``python -m tools.ceiling world|agent ...`` are the two processes; :func:`run_ceiling`
+starts and supervises them (every process ends, also on failure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
+
+RETRY_S = 0.02
+READY_TIMEOUT_S = 60.0
+SILENCE_TIMEOUT_S = 30.0
+POLL_S = 0.05
+EXIT_GRACE_S = 10.0
+
+
+class CeilingError(RuntimeError):
+    """A ceiling run failed; the message says which process and why, in one line."""
+
+
+def _header(payload: bytes, run_id: str) -> tuple[int, int, int] | None:
+    """(kind, sender, tick) of a message of this run; None for anything else."""
+    try:
+        msg = msgpack.unpackb(payload)
+    except Exception:
+        return None
+    if type(msg) is not list or len(msg) != 6 or msg[0] != WIRE_VERSION or msg[1] != run_id:
+        return None
+    return msg[2], msg[3], msg[4]
+
+
+def _sensing_template(scenario, agent: int) -> Sensing:
+    """A sensing message of agent ``agent`` (0-based) with the shapes of a real one."""
+    m = len(scenario.neighbours(agent))
+    rng = np.random.default_rng(agent)
+    return Sensing(
+        tick=0,
+        t=0.0,
+        rel_positions=rng.standard_normal((m, 2)),
+        rel_headings=rng.standard_normal(m),
+        compass=0.5 if scenario.compass else None,
+        references=rng.standard_normal((1, 2)) if agent + 1 in scenario.pinned else None,
+        reference_rate=None,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# The two processes
+
+
+def ceiling_world(scenario, transport, run_id: str) -> dict:
+    """Drive ``scenario.ticks`` lockstep rounds; returns the measurements."""
+    keys = Keys(run_id)
+    k = scenario.initial_estimates.shape[1]
+    codec = Codec(run_id, k)
+    n = scenario.n
+    ids = range(1, n + 1)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    for i in ids:
+        transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
+    send = {i: transport.publisher(keys.sense(i)) for i in ids}
+    templates = {i: _sensing_template(scenario, i - 1) for i in ids}
+
+    def receive(timeout: float):
+        try:
+            source, payload = inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        head = _header(payload, run_id)
+        return None if head is None or head[1] != source else head
+
+    start = time.perf_counter()
+    ready: set[int] = set()
+    probe = codec.probe()
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    next_send = 0.0
+    while len(ready) < n:
+        now = time.monotonic()
+        if now >= deadline:
+            raise CeilingError(f"not ready after {READY_TIMEOUT_S:g} s: agents {sorted(set(ids) - ready)}")
+        if now >= next_send:
+            for i in ids:
+                if i not in ready:
+                    send[i](probe)
+            next_send = now + RETRY_S
+        head = receive(max(0.0, next_send - now))
+        if head is not None and head[0] == Kind.READY:
+            ready.add(head[1])
+    ready_s = time.perf_counter() - start
+
+    sense_bytes = command_bytes = 0
+    loop_start = time.perf_counter()
+    tick = -1
+    try:
+        for tick in range(scenario.ticks):
+            t = tick * scenario.dt
+            for i in ids:
+                s = templates[i]
+                payload = codec.sense(Sensing(tick, t, s.rel_positions, s.rel_headings, s.compass, s.references))
+                sense_bytes += len(payload)
+                send[i](payload)
+            answered: set[int] = set()
+            while len(answered) < n:
+                try:
+                    source, payload = inbox.get(timeout=SILENCE_TIMEOUT_S)
+                except queue.Empty:
+                    raise CeilingError(f"tick {tick}: no command from agents {sorted(set(ids) - answered)}") from None
+                head = _header(payload, run_id)
+                if head is not None and head[0] == Kind.COMMAND and head[1] == source and head[2] == tick:
+                    answered.add(source)
+                    command_bytes += len(payload)
+        loop_s = time.perf_counter() - loop_start
+    finally:
+        stop = codec.stop(tick, "end of run")
+        for i in ids:
+            send[i](stop)
+    from agent.lifecycle import process_usage
+
+    return {
+        "ticks": scenario.ticks,
+        "ready_s": ready_s,
+        "loop_wall_s": loop_s,
+        "ticks_per_s": scenario.ticks / loop_s,
+        "sense_bytes_per_tick": sense_bytes / scenario.ticks,
+        "command_bytes_per_tick": command_bytes / scenario.ticks,
+        "usage": process_usage(),
+    }
+
+
+def ceiling_agent(cfg, transport) -> dict:
+    """Answer every tick the world drives, with a real-sized estimate and command."""
+    keys = Keys(cfg.run_id)
+    codec = Codec(cfg.run_id, cfg.n_estimates)
+    me, neighbours = cfg.agent_id, set(cfg.neighbours)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    transport.subscribe(keys.sense(me), lambda key, payload: inbox.put((WORLD_ID, payload)))
+    for j in neighbours:
+        transport.subscribe(keys.estimate(j), lambda key, payload, j=j: inbox.put((j, payload)))
+    send_estimate = transport.publisher(keys.estimate(me))
+    send_command = transport.publisher(keys.command(me))
+    zeros = np.zeros((cfg.n_estimates, 2))
+    velocity = np.zeros(2)
+    u = np.zeros(2)
+    heard: dict[int, set[int]] = {}  # tick -> neighbours whose estimate for it arrived
+    senses: set[int] = set()
+    stopped = False
+
+    def receive(timeout: float) -> bool:
+        """Take one message; False on timeout."""
+        nonlocal stopped
+        try:
+            source, payload = inbox.get(timeout=timeout)
+        except queue.Empty:
+            return False
+        head = _header(payload, cfg.run_id)
+        if head is None or head[1] != source:
+            return True
+        kind, _, tick = head
+        if source == WORLD_ID:
+            if kind == Kind.SENSE:
+                senses.add(tick)
+            elif kind == Kind.PROBE:
+                senses.add(-1)
+            elif kind == Kind.STOP:
+                stopped = True
+        elif kind in (Kind.HELLO, Kind.ESTIMATE):
+            heard.setdefault(tick, set()).add(source)  # HELLO carries tick -1
+        return True
+
+    # readiness: HELLO until tick 0 arrives; READY once the world and every neighbour were heard
+    hello, ready = codec.hello(me), codec.ready(me, os.getpid())
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    next_send = 0.0
+    while 0 not in senses and not stopped:
+        now = time.monotonic()
+        if now >= deadline:
+            raise CeilingError(f"ceiling agent {me}: not ready after {READY_TIMEOUT_S:g} s")
+        if now >= next_send:
+            send_estimate(hello)
+            if -1 in senses and neighbours <= set().union(*heard.values()):
+                send_command(ready)
+            next_send = now + RETRY_S
+        receive(max(0.0, next_send - now))
+
+    estimate_bytes = 0
+    ticks = 0
+    if not stopped:
+        payload = codec.estimate(Estimate(me, 0, zeros, velocity))
+        send_estimate(payload)
+    while not stopped:
+        tick = ticks
+        while not stopped and not (tick in senses and neighbours <= heard.get(tick, set())):
+            if not receive(SILENCE_TIMEOUT_S):
+                raise CeilingError(f"ceiling agent {me}: nothing for tick {tick} within {SILENCE_TIMEOUT_S:g} s")
+        if stopped:
+            break
+        heard.pop(tick, None)
+        senses.discard(tick)
+        payload = codec.estimate(Estimate(me, tick + 1, zeros, velocity))
+        estimate_bytes += len(payload)
+        send_estimate(payload)
+        send_command(codec.command(Command(me, tick, 0.0, 0.0, 0.0, u, zeros)))
+        ticks += 1
+    from agent.lifecycle import process_usage
+
+    return {
+        "agent": me,
+        "ticks": ticks,
+        "estimate_bytes_per_tick": estimate_bytes / max(1, ticks),
+        "usage": process_usage(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
+    from agent.config import AgentConfig
+    from agent.lifecycle import die_with_parent, end_on_signals
+    from agent.transport import ZenohTransport, zenoh_config
+    from world.scenario import load_scenario
+
+    parser = argparse.ArgumentParser(prog="python -m tools.ceiling", description="one process of a bare-ceiling run")
+    parser.add_argument("role", choices=["world", "agent"])
+    parser.add_argument("--scenario", help="world: scenario file")
+    parser.add_argument("--run-id", help="world: run id")
+    parser.add_argument("--config", help="agent: agent config JSON")
+    parser.add_argument("--out", help="world: where to write the measurements (JSON)")
+    parser.add_argument("--listen", action="append", default=None)
+    parser.add_argument("--connect", action="append", default=None)
+    parser.add_argument("--parent-pid", type=int, default=None)
+    args = parser.parse_args(argv)
+    end_on_signals()
+    die_with_parent(args.parent_pid)
+    conf = zenoh_config("peer", listen=args.listen, connect=args.connect)
+    try:
+        if args.role == "world":
+            scenario = load_scenario(args.scenario)
+            with zenoh.open(conf) as session, ZenohTransport(session) as transport:
+                result = ceiling_world(scenario, transport, args.run_id)
+            Path(args.out).write_text(json.dumps(result, indent=1))
+        else:
+            cfg = AgentConfig.load(args.config)
+            with zenoh.open(conf) as session, ZenohTransport(session) as transport:
+                result = ceiling_agent(cfg, transport)
+            print(json.dumps(result), flush=True)
+    except CeilingError as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# Starting and supervising a ceiling run
+
+
+def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.executable) -> dict:
+    """Run the bare ceiling of ``scenario`` (loaded by the world from ``scenario_source``).
+
+    Returns the world's measurements plus ``agents`` (each agent's summary) and ``wall_s``.
+    Raises CeilingError when a process fails; every process of the run has ended by then.
+    """
+    from tools.launcher import Child, _end_all, free_port, new_run_id
+
+    run_id = new_run_id()
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    world_ep = f"tcp/127.0.0.1:{free_port()}"
+    me = str(os.getpid())
+    children: list[Child] = []
+
+    def spawn(role: str, args: list[str]) -> Child:
+        name = role.replace(" ", "_")
+        log = logs / f"{name}.log"
+        with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
+            popen = subprocess.Popen(
+                [python, "-m", "tools.ceiling", *args, "--parent-pid", me],
+                stdout=stdout,
+                stderr=err,
+                start_new_session=True,
+            )
+        children.append(Child(role, popen, log))
+        return children[-1]
+
+    start = time.perf_counter()
+    try:
+        world = spawn(
+            "world",
+            ["world", "--scenario", scenario_source, "--run-id", run_id, "--out", str(out / "metrics.json"),
+             "--listen", world_ep],
+        )
+        for i in range(1, scenario.n + 1):
+            cfg_path = out / f"agent_{i}.json"
+            scenario.agent_config(i, run_id).save(cfg_path)
+            spawn(f"agent {i}", ["agent", "--config", str(cfg_path), "--connect", world_ep,
+                                 "--listen", "tcp/127.0.0.1:0"])
+        failure = _supervise(children, world)
+    except KeyboardInterrupt:
+        failure = "interrupted"
+    finally:
+        _end_all(children)
+    if failure:
+        raise CeilingError(f"ceiling run {out}: {failure}")
+    result = json.loads((out / "metrics.json").read_text())
+    result["agents"] = [json.loads(c.log.with_suffix(".out").read_text()) for c in children[1:]]
+    result["wall_s"] = time.perf_counter() - start
+    return result
+
+
+def _supervise(children, world) -> str:
+    """'' once the world and every agent have exited 0, else what went wrong."""
+    world_done_at = None
+    while True:
+        for child in children:
+            rc = child.popen.poll()
+            if rc is not None and rc != 0:
+                detail = child.last_error_line()
+                return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
+        if world.popen.poll() == 0:
+            world_done_at = world_done_at or time.monotonic()
+            if all(c.popen.poll() is not None for c in children):
+                return ""
+            if time.monotonic() - world_done_at > EXIT_GRACE_S:
+                return f"agents {[c.role for c in children if c.popen.poll() is None]} did not exit"
+        try:
+            world.popen.wait(timeout=POLL_S)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+if __name__ == "__main__":
+    sys.exit(main())
