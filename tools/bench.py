@@ -126,9 +126,10 @@ def control_step_cpu(scenario) -> dict:
     clock = time.thread_time_ns
     world = WorldModel(scenario)
     recorder = Recorder(world, None)
-    configs = [scenario.agent_config(i + 1, "bench") for i in range(scenario.n)]
+    run_id = "r00000000"  # as long as a real run id, so message sizes match
+    configs = [scenario.agent_config(i + 1, run_id) for i in range(scenario.n)]
     neighbours = [np.array(c.neighbours) - 1 for c in configs]
-    codec = Codec("bench", configs[0].n_estimates)
+    codec = Codec(run_id, configs[0].n_estimates)
     step_ns: list[int] = []
     world_ns: list[int] = []
     encode: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
@@ -539,6 +540,8 @@ def bench(
 ) -> None:
     """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process reference."""
     console = Console(highlight=False)
+    if not console.is_terminal:  # a file or a pipe: room for the whole table
+        console = Console(highlight=False, width=130)
     err = Console(stderr=True, highlight=False)
     ns = tuple(n) if n else ((5,) if quick else DEFAULT_NS)
     if any(x < 2 for x in ns):
@@ -558,6 +561,8 @@ def bench(
     console.print(bench_table(result))
     if result["profile"]:
         console.print(profile_table(result["profile"]))
+        focus = result["profile"]["cumtime_us_per_tick"]
+        console.print("per tick (cumulative): " + ", ".join(f"{k} {v:.0f} us" for k, v in focus.items()), markup=False)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))

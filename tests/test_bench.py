@@ -1,0 +1,166 @@
+"""The benchmark: the lattice generator, and the quickest bench end to end (real processes,
+real Zenoh on loopback). No speed is asserted anywhere: only that every number is there and
+positive, and that no process outlives a run."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tools.cli import app
+from tools.lattice import lattice_scenario, lattice_toml, triangulated_lattice
+from world.scenario import ScenarioError, parse_scenario, rigidity_matrix
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _connected(n: int, edges: list[tuple[int, int]]) -> bool:
+    adjacent = {i: set() for i in range(n)}
+    for i, j in edges:
+        adjacent[i].add(j)
+        adjacent[j].add(i)
+    seen, frontier = {0}, [0]
+    while frontier:
+        for j in adjacent[frontier.pop()] - seen:
+            seen.add(j)
+            frontier.append(j)
+    return len(seen) == n
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    """Command lines of live processes (not this one) that mention ``text``."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append(f"{pid}: {cmdline}")
+    return found
+
+
+# --------------------------------------------------------------------------------------
+# The lattice generator
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 7, 20, 50])
+def test_lattice_has_2n_minus_3_edges_full_rank_and_is_connected(n):
+    spacing = 0.1
+    positions, edges = triangulated_lattice(n, spacing)
+    assert positions.shape == (n, 2)
+    assert len(edges) == 2 * n - 3
+    assert len(set(edges)) == len(edges)
+    assert all(0 <= i < j < n for i, j in edges)
+    rank = np.linalg.matrix_rank(rigidity_matrix(positions, np.array(edges)))
+    assert rank == 2 * n - 3
+    assert _connected(n, edges)
+    # every edge is a lattice edge, one spacing long; no two agents share a position
+    lengths = [np.hypot(*(positions[i] - positions[j])) for i, j in edges]
+    assert np.allclose(lengths, spacing)
+    gaps = np.hypot(*(positions[:, None, :] - positions[None, :, :]).transpose(2, 0, 1))
+    assert gaps[~np.eye(n, dtype=bool)].min() > 0.99 * spacing
+
+
+@pytest.mark.parametrize("n", [5, 20, 50])
+def test_lattice_scenario_passes_the_scenario_rigidity_check(n):
+    scenario, text = lattice_scenario(n, ticks=50)
+    assert scenario.n == n and scenario.a == 2 * n - 3 and scenario.rigidity_rank == 2 * n - 3
+    assert scenario.ticks == 50 and not scenario.warnings
+    again = parse_scenario(text, "again")
+    assert np.array_equal(again.edges, scenario.edges)
+    assert np.array_equal(again.desired, scenario.desired)
+
+
+def test_a_lattice_with_an_edge_removed_is_rejected_by_the_rigidity_check():
+    text = lattice_toml(20, ticks=10)
+    scenario = parse_scenario(text)
+    kept = (scenario.edges[1:] + 1).tolist()
+    start = text.index("edges = ")
+    end = text.index("\n", start)
+    with pytest.raises(ScenarioError, match="rigid|connected"):
+        parse_scenario(text[:start] + f"edges = {kept}" + text[end:])
+
+
+def test_lattice_needs_two_agents_and_two_ticks():
+    with pytest.raises(ValueError):
+        triangulated_lattice(1)
+    with pytest.raises(ValueError):
+        lattice_toml(5, ticks=1)
+
+
+# --------------------------------------------------------------------------------------
+# End to end
+
+
+def _positive(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+
+
+def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
+    out = tmp_path / "bench.json"
+    runs = tmp_path / "runs"
+    result = CliRunner().invoke(
+        app, ["bench", "--quick", "--ticks", "30", "--json", str(out), "--keep", str(runs), "--profile", "5"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "real/" in result.output and "n/a (no realtime clock)" in result.output
+    assert _processes_mentioning(str(tmp_path)) == []
+
+    data = json.loads(out.read_text())
+    assert data["schema"] == "zflock-bench/1"
+    assert data["date"]
+    machine = data["machine"]
+    assert _positive(machine["cpu_count"]) and machine["cpu_model"] and machine["python"]
+    assert data["settings"]["repeat"] == 1 and data["settings"]["quick"] is True
+    assert data["settings"]["ns"] == [5]
+    assert data["realtime"]["largest_n_at_20hz_under_1pct_missed"] == "n/a (no realtime clock)"
+    (r,) = data["results"]
+    assert r["n"] == 5 and r["edges"] == 7 and r["ticks"] == 30
+    for kind in ("ceiling", "real", "reference"):
+        assert _positive(r[kind]["ticks_per_s"]), kind
+        assert len(r[kind]["runs"]) == 1
+    for kind in ("ceiling", "real"):
+        assert _positive(r[kind]["ready_s"]), kind
+        assert _positive(r[kind]["agent_peak_rss_mb"]["max"]), kind
+    for key in ("real_over_ceiling", "real_over_ceiling_of_medians", "startup_to_ready_s", "agent_peak_rss_mb"):
+        assert _positive(r[key]), key
+    step = r["control_step_cpu_us"]
+    assert _positive(step["median_us"]) and step["p99_us"] >= step["median_us"]
+    assert step["samples"] == 5 * 30
+    assert r["realtime_20hz"] == "n/a (no realtime clock)"
+    # the ceiling sends what a real run sends: same sizes per message kind
+    sizes = r["message_bytes"]
+    for kind in ("sense", "estimate", "command"):
+        assert _positive(sizes["real"][kind])
+        assert abs(sizes["ceiling"][kind] - sizes["real"][kind]) <= 0.05 * sizes["real"][kind], kind
+    profile = data["profile"]
+    assert profile["n"] == 5 and _positive(profile["main_thread_cpu_us_per_tick"])
+    assert _positive(profile["cumtime_us_per_tick"]["agent_step"])
+    assert profile["top_tottime"]
+
+
+def test_a_failing_ceiling_run_ends_every_process(tmp_path):
+    from tools.ceiling import CeilingError, run_ceiling
+
+    scenario, _ = lattice_scenario(5, ticks=10)
+    with pytest.raises(CeilingError, match="world"):
+        run_ceiling(scenario, str(tmp_path / "missing.toml"), tmp_path / "run")
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_bench_runs_as_a_script():
+    done = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "bench.py"), "--help"], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert "--repeat" in done.stdout
