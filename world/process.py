@@ -43,6 +43,7 @@ def run_world(
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
+    departure_timeout_s: float = 10.0,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
     keys = Keys(run_id)
@@ -77,6 +78,7 @@ def run_world(
             if is_alive:
                 alive.add(agent)
             elif agent in alive:
+                alive.discard(agent)
                 raise WorldError(f"agent {agent} disappeared (liveliness token dropped)")
             return None
         try:
@@ -154,6 +156,8 @@ def run_world(
             send_sense[i](codec.stop(tick, reason))
         recorder.close()
 
+    _await_departures(inbox, alive, departure_timeout_s)
+
     if failure is not None:
         if recorder.count > 0:
             write_results(out, scenario, recorder, {"status": "failed", "failure": failure})
@@ -171,6 +175,26 @@ def run_world(
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }
     return write_results(out, scenario, recorder, extra)
+
+
+def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: float) -> None:
+    """Return once every agent that announced itself has left (its liveliness token is
+    gone; agents leave on STOP), or after ``timeout_s``.
+
+    The world leaves last: an agent that sees the world's token drop treats it as the world
+    dying, and over Zenoh that drop can overtake the STOP sent just before it."""
+    deadline = time.monotonic() + timeout_s
+    while alive:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return
+        try:
+            source, payload = inbox.get(timeout=remaining)
+        except queue.Empty:
+            return
+        if source == TOKEN:
+            key, is_alive = payload
+            (alive.add if is_alive else alive.discard)(int(key.rsplit("/", 1)[1]))
 
 
 def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
