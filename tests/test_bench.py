@@ -5,7 +5,6 @@ positive, and that no process outlives a run."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from tests.conftest import project_processes
 from tools.cli import app
 from tools.lattice import lattice_scenario, lattice_toml, triangulated_lattice
 from world.scenario import ScenarioError, parse_scenario, rigidity_matrix
@@ -32,21 +32,6 @@ def _connected(n: int, edges: list[tuple[int, int]]) -> bool:
             seen.add(j)
             frontier.append(j)
     return len(seen) == n
-
-
-def _processes_mentioning(text: str) -> list[str]:
-    """Command lines of live processes (not this one) that mention ``text``."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmdline:
-            found.append(f"{pid}: {cmdline}")
-    return found
 
 
 # --------------------------------------------------------------------------------------
@@ -114,7 +99,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert "real/" in result.output and "n/a (no realtime clock)" in result.output
-    assert _processes_mentioning(str(tmp_path)) == []
+    assert project_processes() == []
 
     data = json.loads(out.read_text())
     assert data["schema"] == "zflock-bench/1"
@@ -155,7 +140,7 @@ def test_a_failing_ceiling_run_ends_every_process(tmp_path):
     scenario, _ = lattice_scenario(5, ticks=10)
     with pytest.raises(CeilingError, match="world"):
         run_ceiling(scenario, str(tmp_path / "missing.toml"), tmp_path / "run")
-    assert _processes_mentioning(str(tmp_path)) == []
+    assert project_processes() == []
 
 
 def test_bench_runs_as_a_script():
