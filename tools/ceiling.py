@@ -9,7 +9,8 @@ packed by :class:`agent.wire.Codec` (same envelope, same body shapes) and sent t
 :class:`agent.transport.ZenohTransport`; receivers read the envelope (msgpack) and nothing
 else. There is no world model, no recording, no body validation and no control step, so the
 tick rate it reaches is what the message pattern alone allows on this machine. Readiness is
-proven with the same HELLO / PROBE / READY handshake as a real run.
+proven with the same HELLO / PROBE / READY handshake as a real run; agents announce
+themselves with liveliness tokens and the world leaves last, as in a real run.
 
 ``python -m tools.ceiling world|agent ...`` are the two processes; :func:`run_ceiling`
 starts and supervises them (every process ends, also on failure).
@@ -36,6 +37,7 @@ READY_TIMEOUT_S = 60.0
 SILENCE_TIMEOUT_S = 30.0
 POLL_S = 0.05
 EXIT_GRACE_S = 10.0
+TOKEN = "token"
 
 
 class CeilingError(RuntimeError):
@@ -82,16 +84,25 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     for i in ids:
         transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
+    transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
     send = {i: transport.publisher(keys.sense(i)) for i in ids}
+    alive: set[int] = set()
+
+    def take(source, payload):
+        """The header of a message from agent ``source``; None for tokens and strays."""
+        if source == TOKEN:
+            key, is_alive = payload
+            (alive.add if is_alive else alive.discard)(int(key.rsplit("/", 1)[1]))
+            return None
+        head = _header(payload, run_id)
+        return None if head is None or head[1] != source else head
     templates = {i: _sensing_template(scenario, i - 1) for i in ids}
 
     def receive(timeout: float):
         try:
-            source, payload = inbox.get(timeout=timeout)
+            return take(*inbox.get(timeout=timeout))
         except queue.Empty:
             return None
-        head = _header(payload, run_id)
-        return None if head is None or head[1] != source else head
 
     start = time.perf_counter()
     ready: set[int] = set()
@@ -129,8 +140,8 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
                     source, payload = inbox.get(timeout=SILENCE_TIMEOUT_S)
                 except queue.Empty:
                     raise CeilingError(f"tick {tick}: no command from agents {sorted(set(ids) - answered)}") from None
-                head = _header(payload, run_id)
-                if head is not None and head[0] == Kind.COMMAND and head[1] == source and head[2] == tick:
+                head = take(source, payload)
+                if head is not None and head[0] == Kind.COMMAND and head[2] == tick:
                     answered.add(source)
                     command_bytes += len(payload)
         loop_s = time.perf_counter() - loop_start
@@ -138,6 +149,13 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
         stop = codec.stop(tick, "end of run")
         for i in ids:
             send[i](stop)
+    # leave last, as the real world does: agents leave on STOP and their tokens go
+    deadline = time.monotonic() + EXIT_GRACE_S
+    while alive and time.monotonic() < deadline:
+        try:
+            take(*inbox.get(timeout=max(0.0, deadline - time.monotonic())))
+        except queue.Empty:
+            break
     from agent.lifecycle import process_usage
 
     return {
@@ -162,6 +180,7 @@ def ceiling_agent(cfg, transport) -> dict:
         transport.subscribe(keys.estimate(j), lambda key, payload, j=j: inbox.put((j, payload)))
     send_estimate = transport.publisher(keys.estimate(me))
     send_command = transport.publisher(keys.command(me))
+    transport.declare_token(keys.alive_agent(me))
     zeros = np.zeros((cfg.n_estimates, 2))
     velocity = np.zeros(2)
     u = np.zeros(2)
