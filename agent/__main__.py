@@ -10,7 +10,7 @@ import time
 import zenoh
 
 from agent.config import AgentConfig
-from agent.lifecycle import die_with_parent, end_on_signals, process_usage
+from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.transport import ZenohTransport, zenoh_config
 
@@ -35,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:
             report = run_agent(cfg, transport)
+            lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
+            usage = process_usage()
     except AgentError as exc:
         print(str(exc), file=sys.stderr)
         return 1
@@ -48,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         "keys_received": sorted(report.keys_received),
         "rejected": dict(report.rejected),
         "cpu_s": time.process_time(),
-        "usage": process_usage(),  # peak RSS and CPU, read while this agent is still alive
+        "usage": usage,  # peak RSS and CPU so far, read while this agent is still alive
+        "lockstep_cpu_s": lockstep_cpu,
     }
     print(json.dumps(summary), flush=True)
     return 0 if report.stop_reason == "end of run" else 1

@@ -37,8 +37,8 @@ def die_with_parent(parent_pid: int | None) -> None:
 
 def process_usage() -> dict:
     """This process's resource use so far: peak and current resident memory (kB, from
-    /proc/self/status; None where there is no procfs) and CPU seconds (all threads, and the
-    calling thread alone)."""
+    /proc/self/status; None where there is no procfs) and CPU seconds of all its threads
+    (``cpu_s``) and of the calling thread alone (``thread_cpu_s``)."""
     fields = {"VmHWM": "vm_hwm_kb", "VmRSS": "vm_rss_kb"}
     memory = dict.fromkeys(fields.values())
     try:
@@ -49,5 +49,16 @@ def process_usage() -> dict:
                     memory[fields[name]] = int(value.split()[0])
     except (OSError, ValueError):
         pass
-    times = os.times()
-    return {**memory, "cpu_user_s": times.user, "cpu_system_s": times.system, "thread_cpu_s": time.thread_time()}
+    process, thread = cpu_times()
+    return {**memory, "cpu_s": process, "thread_cpu_s": thread}
+
+
+def cpu_times() -> tuple[float, float]:
+    """(CPU seconds of all this process's threads, of the calling thread)."""
+    return time.process_time(), time.thread_time()
+
+
+def cpu_since(start: tuple[float, float]) -> dict:
+    """CPU used since ``start`` (from :func:`cpu_times` on the same thread), seconds."""
+    process, thread = cpu_times()
+    return {"process": process - start[0], "main_thread": thread - start[1]}

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.config import AgentConfig
+from agent.lifecycle import cpu_times
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
@@ -40,6 +41,7 @@ class AgentReport:
     stop_reason: str = ""
     keys_received: set[str] = field(default_factory=set)
     rejected: Counter = field(default_factory=Counter)
+    lockstep_cpu_start: tuple[float, float] | None = None  # cpu_times() when tick 0 began
 
 
 def run_agent(
@@ -155,6 +157,7 @@ def run_agent(
             send_command(ready)
 
     # --- lockstep -------------------------------------------------------------------
+    report.lockstep_cpu_start = cpu_times()
     state = initial_state(cfg, first)
     send_estimate(codec.estimate(outgoing_estimate(cfg, state, 0)))
     sensing = first

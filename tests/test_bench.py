@@ -117,6 +117,10 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     for kind in ("ceiling", "real"):
         assert _positive(r[kind]["ready_s"]), kind
         assert _positive(r[kind]["agent_peak_rss_mb"]["max"]), kind
+        cpu = r[kind]["cpu_per_tick"]
+        for key in ("wall_ms", "world_ms", "world_main_thread_ms", "agent_ms", "agent_main_thread_ms",
+                    "all_processes_ms", "machine_share"):
+            assert _positive(cpu[key]), (kind, key)
     for key in ("real_over_ceiling", "real_over_ceiling_of_medians", "startup_to_ready_s", "agent_peak_rss_mb"):
         assert _positive(r[key]), key
     step = r["control_step_cpu_us"]

@@ -49,6 +49,7 @@ DEFAULT_REPEAT = 3
 QUICK_TICKS = 40
 REALTIME_NA = "n/a (no realtime clock)"
 PROFILE_TOP = 15
+PROFILE_TICKS = 500  # a longer run than the bench's, so that start-up weighs little
 # what the profile summary adds up, per tick: name -> substrings of the function's label
 PROFILE_FOCUS = {
     "agent_step": ("step.py", "(agent_step)"),
@@ -204,8 +205,21 @@ def _peak_rss_mb(summaries: list[dict]) -> list[float]:
     return [s["usage"]["vm_hwm_kb"] / 1024.0 for s in summaries if s.get("usage", {}).get("vm_hwm_kb")]
 
 
-def _agent_cpu_s(summaries: list[dict]) -> list[float]:
-    return [s["usage"]["cpu_user_s"] + s["usage"]["cpu_system_s"] for s in summaries if "usage" in s]
+def _cpu_per_tick(world: dict, agents: list[dict], ticks: int, loop_wall_s: float) -> dict:
+    """Lockstep-loop CPU per tick, ms: the world, the median agent, every process together
+    (``process`` = all threads; ``main_thread`` = the loop's own thread), and the share of
+    the machine's CPUs the run kept busy."""
+    ms = 1000.0 / ticks
+    total = world["process"] + sum(a["process"] for a in agents)
+    return {
+        "wall_ms": loop_wall_s * ms,
+        "world_ms": world["process"] * ms,
+        "world_main_thread_ms": world["main_thread"] * ms,
+        "agent_ms": statistics.median(a["process"] for a in agents) * ms,
+        "agent_main_thread_ms": statistics.median(a["main_thread"] for a in agents) * ms,
+        "all_processes_ms": total * ms,
+        "machine_share": total / (loop_wall_s * (os.cpu_count() or 1)),
+    }
 
 
 def ceiling_once(scenario, source: Path, folder: Path) -> dict:
@@ -222,7 +236,9 @@ def ceiling_once(scenario, source: Path, folder: Path) -> dict:
         "loop_wall_s": r["loop_wall_s"],
         "wall_s": r["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
-        "agent_cpu_s": {"median": statistics.median(_agent_cpu_s(r["agents"]))},
+        "cpu_per_tick": _cpu_per_tick(
+            r["loop_cpu_s"], [a["lockstep_cpu_s"] for a in r["agents"]], scenario.ticks, r["loop_wall_s"]
+        ),
         "message_bytes": {
             "sense": r["sense_bytes_per_tick"] / scenario.n,
             "estimate": statistics.mean(a["estimate_bytes_per_tick"] for a in r["agents"]),
@@ -248,7 +264,9 @@ def real_once(scenario, source: Path, folder: Path, python: str = sys.executable
         "loop_wall_s": m["loop_wall_s"],
         "wall_s": m["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
-        "agent_cpu_s": {"median": statistics.median(_agent_cpu_s(summaries))},
+        "cpu_per_tick": _cpu_per_tick(
+            m["loop_cpu_s"], [a["lockstep_cpu_s"] for a in summaries], scenario.ticks, m["loop_wall_s"]
+        ),
     }
 
 
@@ -341,6 +359,7 @@ def _summary(runs: list[dict]) -> dict:
             "median": _median([r["agent_peak_rss_mb"]["median"] for r in runs]),
             "max": max(r["agent_peak_rss_mb"]["max"] for r in runs),
         }
+        out["cpu_per_tick"] = {key: _median([r["cpu_per_tick"][key] for r in runs]) for key in runs[0]["cpu_per_tick"]}
     out["runs"] = runs
     return out
 
@@ -370,12 +389,7 @@ def run_bench(
     root = Path(tempfile.mkdtemp(prefix="zflock-bench-")) if temporary else workdir
     root.mkdir(parents=True, exist_ok=True)
     try:
-        scenarios = {}
-        for n in ns:
-            scenario, text = lattice_scenario(n, ticks=ticks or default_ticks(n))
-            source = root / f"lattice-{n}.toml"
-            source.write_text(text)
-            scenarios[n] = (scenario, source)
+        scenarios = {n: _lattice_file(root, n, ticks or default_ticks(n), "bench") for n in ns}
         runs = {n: {"ceiling": [], "real": [], "reference": []} for n in ns}
         for r in range(repeat):
             for n in ns:
@@ -423,8 +437,8 @@ def run_bench(
             )
         profile = None
         if profile_n is not None:
-            scenario, source = scenarios.get(profile_n) or _lattice_file(root, profile_n, ticks)
-            log(f"profiling agent 1 of a real run, N={profile_n}")
+            scenario, source = _lattice_file(root, profile_n, ticks or PROFILE_TICKS, "profile")
+            log(f"profiling the busiest agent of a real run, N={profile_n}")
             profile = profile_agent(scenario, source, root / f"profile-n{profile_n}")
     finally:
         if temporary:
@@ -451,9 +465,9 @@ def run_bench(
     }
 
 
-def _lattice_file(root: Path, n: int, ticks: int | None):
-    scenario, text = lattice_scenario(n, ticks=ticks or default_ticks(n))
-    source = root / f"lattice-{n}.toml"
+def _lattice_file(root: Path, n: int, ticks: int, prefix: str):
+    scenario, text = lattice_scenario(n, ticks=ticks)
+    source = root / f"{prefix}-lattice-{n}.toml"
     source.write_text(text)
     return scenario, source
 
@@ -498,6 +512,29 @@ def bench_table(result: dict) -> Table:
             f"{r['startup_to_ready_s']:.2f}",
             r["realtime_20hz"],
         )
+    return table
+
+
+def cpu_table(result: dict) -> Table:
+    table = Table(
+        title="where the time goes: lockstep-loop CPU per tick, ms (all threads / the loop's own thread)",
+        caption="world and agent: CPU of one process per tick; all: every process of the run; "
+        "share: all / (wall x CPUs)",
+    )
+    for header in ("N", "kind", "wall", "world", "agent (median)", "all", "share"):
+        table.add_column(header, justify="right")
+    for r in result["results"]:
+        for kind in ("ceiling", "real"):
+            c = r[kind]["cpu_per_tick"]
+            table.add_row(
+                str(r["n"]),
+                kind,
+                f"{c['wall_ms']:.2f}",
+                f"{c['world_ms']:.2f} / {c['world_main_thread_ms']:.2f}",
+                f"{c['agent_ms']:.2f} / {c['agent_main_thread_ms']:.2f}",
+                f"{c['all_processes_ms']:.1f}",
+                f"{c['machine_share']:.0%}",
+            )
     return table
 
 
@@ -559,6 +596,7 @@ def bench(
         err.print(f"error: {exc}", markup=False)
         raise typer.Exit(1)
     console.print(bench_table(result))
+    console.print(cpu_table(result))
     if result["profile"]:
         console.print(profile_table(result["profile"]))
         focus = result["profile"]["cumtime_us_per_tick"]

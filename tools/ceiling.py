@@ -30,6 +30,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from agent.lifecycle import cpu_since, cpu_times
 from agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
 
 RETRY_S = 0.02
@@ -125,6 +126,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
 
     sense_bytes = command_bytes = 0
     loop_start = time.perf_counter()
+    loop_cpu_start = cpu_times()
     tick = -1
     try:
         for tick in range(scenario.ticks):
@@ -145,6 +147,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
                     answered.add(source)
                     command_bytes += len(payload)
         loop_s = time.perf_counter() - loop_start
+        loop_cpu = cpu_since(loop_cpu_start)
     finally:
         stop = codec.stop(tick, "end of run")
         for i in ids:
@@ -156,16 +159,14 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
             take(*inbox.get(timeout=max(0.0, deadline - time.monotonic())))
         except queue.Empty:
             break
-    from agent.lifecycle import process_usage
-
     return {
         "ticks": scenario.ticks,
         "ready_s": ready_s,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
+        "loop_cpu_s": loop_cpu,
         "sense_bytes_per_tick": sense_bytes / scenario.ticks,
         "command_bytes_per_tick": command_bytes / scenario.ticks,
-        "usage": process_usage(),
     }
 
 
@@ -227,6 +228,7 @@ def ceiling_agent(cfg, transport) -> dict:
 
     estimate_bytes = 0
     ticks = 0
+    lockstep_cpu_start = cpu_times()
     if not stopped:
         payload = codec.estimate(Estimate(me, 0, zeros, velocity))
         send_estimate(payload)
@@ -244,13 +246,11 @@ def ceiling_agent(cfg, transport) -> dict:
         send_estimate(payload)
         send_command(codec.command(Command(me, tick, 0.0, 0.0, 0.0, u, zeros)))
         ticks += 1
-    from agent.lifecycle import process_usage
-
     return {
         "agent": me,
         "ticks": ticks,
         "estimate_bytes_per_tick": estimate_bytes / max(1, ticks),
-        "usage": process_usage(),
+        "lockstep_cpu_s": cpu_since(lockstep_cpu_start),
     }
 
 
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agent.config import AgentConfig
-    from agent.lifecycle import die_with_parent, end_on_signals
+    from agent.lifecycle import die_with_parent, end_on_signals, process_usage
     from agent.transport import ZenohTransport, zenoh_config
     from world.scenario import load_scenario
 
@@ -280,11 +280,13 @@ def main(argv: list[str] | None = None) -> int:
             scenario = load_scenario(args.scenario)
             with zenoh.open(conf) as session, ZenohTransport(session) as transport:
                 result = ceiling_world(scenario, transport, args.run_id)
+                result["usage"] = process_usage()
             Path(args.out).write_text(json.dumps(result, indent=1))
         else:
             cfg = AgentConfig.load(args.config)
             with zenoh.open(conf) as session, ZenohTransport(session) as transport:
                 result = ceiling_agent(cfg, transport)
+                result["usage"] = process_usage()
             print(json.dumps(result), flush=True)
     except CeilingError as exc:
         print(str(exc), file=sys.stderr)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.lifecycle import cpu_since, cpu_times
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -119,6 +120,7 @@ def run_world(
 
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
+        loop_cpu_start = cpu_times()
         last_status = loop_start
         commands: dict[int, object] = {}
         for tick in range(scenario.ticks):
@@ -148,6 +150,7 @@ def run_world(
                 send_status(codec.status(tick, _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))))
                 last_status = now
         loop_s = time.perf_counter() - loop_start
+        loop_cpu = cpu_since(loop_cpu_start)
     except WorldError as exc:
         failure = str(exc)
     finally:
@@ -169,6 +172,7 @@ def run_world(
         "ready_s": ready_s,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
+        "loop_cpu_s": loop_cpu,
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
         "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
