@@ -109,6 +109,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     assert data["settings"]["repeat"] == 1 and data["settings"]["quick"] is True
     assert data["settings"]["ns"] == [5]
     assert data["realtime"]["largest_n_at_20hz_under_1pct_missed"] == "n/a (no realtime clock)"
+    assert isinstance(data["failed_runs"], list)
     (r,) = data["results"]
     assert r["n"] == 5 and r["edges"] == 7 and r["ticks"] == 30
     for kind in ("ceiling", "real", "reference"):
@@ -136,6 +137,57 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     assert profile["n"] == 5 and _positive(profile["main_thread_cpu_us_per_tick"])
     assert _positive(profile["cumtime_us_per_tick"]["agent_step"])
     assert profile["top_tottime"]
+
+
+def _fake_run(rate: float) -> dict:
+    cpu = dict.fromkeys(
+        ("wall_ms", "world_ms", "world_main_thread_ms", "agent_ms", "agent_main_thread_ms", "all_processes_ms",
+         "machine_share"), 1.0
+    )
+    return {
+        "ticks_per_s": rate,
+        "ready_s": 1.0,
+        "loop_wall_s": 1.0,
+        "wall_s": 2.0,
+        "agent_peak_rss_mb": {"median": 40.0, "max": 41.0},
+        "cpu_per_tick": cpu,
+        "message_bytes": {"sense": 1.0, "estimate": 1.0, "command": 1.0},
+    }
+
+
+def test_medians_paired_ratios_and_failed_runs_are_reported(monkeypatch):
+    """The aggregation alone, with the runs replaced by fixed numbers."""
+    import tools.bench as bench
+
+    rates = {"ceiling": iter([100.0, 200.0, 300.0]), "real": iter([50.0, 60.0, 240.0])}
+    failures = iter([True, False, False, False])
+
+    def real(scenario, source, folder):
+        if next(failures):
+            raise bench.BenchError("spurious failure")
+        return _fake_run(next(rates["real"]))
+
+    monkeypatch.setattr(bench, "ceiling_once", lambda s, src, folder: _fake_run(next(rates["ceiling"])))
+    monkeypatch.setattr(bench, "real_once", real)
+    monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
+    lines = []
+    result = bench.run_bench((5,), repeat=3, ticks=5, log=lines.append)
+    (r,) = result["results"]
+    assert r["ceiling"]["ticks_per_s"] == 200.0 and r["real"]["ticks_per_s"] == 60.0
+    assert r["real_over_ceiling_per_repeat"] == [0.5, 0.3, 0.8]
+    assert r["real_over_ceiling"] == 0.5  # median of the paired ratios
+    assert r["real_over_ceiling_of_medians"] == 0.3
+    assert [f["run"] for f in result["failed_runs"]] == ["real N=5 repeat 1"]
+    assert any("attempt 1 of 3 failed" in line for line in lines)
+    assert "failed run(s) were run again" in str(bench.bench_table(result).caption)
+
+    def down(scenario, source, folder):
+        raise bench.BenchError("down")
+
+    monkeypatch.setattr(bench, "ceiling_once", lambda s, src, folder: _fake_run(100.0))
+    monkeypatch.setattr(bench, "real_once", down)
+    with pytest.raises(bench.BenchError, match="all 2 attempts failed"):
+        bench.run_bench((5,), repeat=1, ticks=5, attempts=2)
 
 
 def test_a_failing_ceiling_run_ends_every_process(tmp_path):

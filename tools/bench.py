@@ -48,6 +48,7 @@ DEFAULT_NS = (5, 20, 50)
 DEFAULT_REPEAT = 3
 QUICK_TICKS = 40
 REALTIME_NA = "n/a (no realtime clock)"
+DEFAULT_ATTEMPTS = 3
 PROFILE_TOP = 15
 PROFILE_TICKS = 500  # a longer run than the bench's, so that start-up weighs little
 # what the profile summary adds up, per tick: name -> substrings of the function's label
@@ -372,16 +373,30 @@ def run_bench(
     quick: bool = False,
     workdir: Path | None = None,
     profile_n: int | None = None,
+    attempts: int = DEFAULT_ATTEMPTS,
     log: Callable[[str], None] = lambda line: None,
 ) -> dict:
     """Run the benchmark; returns the JSON-ready result.
 
     ``ticks`` overrides :func:`default_ticks` for every N. Run folders go under ``workdir``
     (kept), or under a temporary directory that is removed afterwards. ``profile_n`` adds a
-    profiled real run of that N (see :func:`profile_agent`).
+    profiled real run of that N (see :func:`profile_agent`). A run that fails is run again,
+    up to ``attempts`` times in all; every failure is logged and listed in ``failed_runs``
+    (a failure is a finding, never a measurement).
     """
-    if repeat < 1:
-        raise ValueError(f"repeat must be >= 1, got {repeat}")
+    if repeat < 1 or attempts < 1:
+        raise ValueError(f"repeat and attempts must be >= 1, got {repeat} and {attempts}")
+    failed_runs: list[dict] = []
+
+    def attempt(label: str, folder: Path, run: Callable[[Path], dict]) -> dict:
+        for k in range(1, attempts + 1):
+            try:
+                return run(folder if k == 1 else folder.with_name(f"{folder.name}-attempt{k}"))
+            except BenchError as exc:
+                failed_runs.append({"run": label, "attempt": k, "failure": str(exc)})
+                log(f"{label}: attempt {k} of {attempts} failed: {exc}")
+        raise BenchError(f"{label}: all {attempts} attempts failed; the last: {failed_runs[-1]['failure']}")
+
     started = time.perf_counter()
     date = datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(timespec="seconds")
     load_start = _load()
@@ -396,9 +411,14 @@ def run_bench(
                 scenario, source = scenarios[n]
                 order = ("ceiling", "real") if r % 2 == 0 else ("real", "ceiling")
                 for kind in order:
-                    folder = root / f"{kind}-n{n}-r{r + 1}"
                     once = ceiling_once if kind == "ceiling" else real_once
-                    runs[n][kind].append(once(scenario, source, folder))
+                    runs[n][kind].append(
+                        attempt(
+                            f"{kind} N={n} repeat {r + 1}",
+                            root / f"{kind}-n{n}-r{r + 1}",
+                            lambda folder: once(scenario, source, folder),
+                        )
+                    )
                 runs[n]["reference"].append(reference_once(scenario))
                 c, x, f = (runs[n][k][-1]["ticks_per_s"] for k in ("ceiling", "real", "reference"))
                 log(
@@ -439,7 +459,11 @@ def run_bench(
         if profile_n is not None:
             scenario, source = _lattice_file(root, profile_n, ticks or PROFILE_TICKS, "profile")
             log(f"profiling the busiest agent of a real run, N={profile_n}")
-            profile = profile_agent(scenario, source, root / f"profile-n{profile_n}")
+            profile = attempt(
+                f"profile N={profile_n}",
+                root / f"profile-n{profile_n}",
+                lambda folder: profile_agent(scenario, source, folder),
+            )
     finally:
         if temporary:
             shutil.rmtree(root, ignore_errors=True)
@@ -456,10 +480,12 @@ def run_bench(
             "statistic": f"median over {repeat} run(s) of each kind; real/ceiling is the median of the "
             "per-repetition ratios (each pair back to back, alternating which ran first)",
             "scenarios": "triangulated lattice, 2N - 3 edges, flocking, sign observer with compass, dt = 0.01 s",
+            "attempts": attempts,
         },
         "load_average": {"start": load_start, "end": _load()},
         "results": results,
         "realtime": {"largest_n_at_20hz_under_1pct_missed": REALTIME_NA},
+        "failed_runs": failed_runs,
         "profile": profile,
         "bench_wall_s": time.perf_counter() - started,
     }
@@ -490,6 +516,11 @@ def bench_table(result: dict) -> Table:
         caption=(
             f"{result['date']} | {m['cpu_model']}, {m['cpu_count']} CPUs | Python {m['python']} | "
             f"load avg {result['load_average']['start']} -> {result['load_average']['end']}"
+            + (
+                f" | {len(result['failed_runs'])} failed run(s) were run again: see failed_runs"
+                if result["failed_runs"]
+                else ""
+            )
         ),
     )
     for header in (
@@ -572,8 +603,11 @@ def bench(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON here")] = None,
     keep: Annotated[Optional[Path], typer.Option("--keep", help="keep every run folder under this directory")] = None,
     profile: Annotated[
-        Optional[int], typer.Option("--profile", help="also profile agent 1 of a real run with this N (cProfile)")
+        Optional[int], typer.Option("--profile", help="also profile the busiest agent of a real run with this N (cProfile)")
     ] = None,
+    attempts: Annotated[
+        int, typer.Option("--attempts", min=1, help="runs of one measurement before giving up; failures are listed")
+    ] = DEFAULT_ATTEMPTS,
 ) -> None:
     """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process reference."""
     console = Console(highlight=False)
@@ -589,13 +623,15 @@ def bench(
     err.print(f"benchmark: N = {', '.join(map(str, ns))}, {repeat} repetition(s)", markup=False)
     try:
         result = run_bench(
-            ns, repeat=repeat, ticks=ticks, quick=quick, workdir=keep, profile_n=profile,
+            ns, repeat=repeat, ticks=ticks, quick=quick, workdir=keep, profile_n=profile, attempts=attempts,
             log=lambda line: err.print(line, markup=False),
         )
     except BenchError as exc:
         err.print(f"error: {exc}", markup=False)
         raise typer.Exit(1)
     console.print(bench_table(result))
+    for failed in result["failed_runs"]:
+        console.print(f"failed and run again: {failed['run']} (attempt {failed['attempt']}): {failed['failure']}", markup=False)
     console.print(cpu_table(result))
     if result["profile"]:
         console.print(profile_table(result["profile"]))
