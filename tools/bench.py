@@ -10,12 +10,17 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
   (VmHWM) from the summary it prints while still alive;
 - reference: the in-process reference (:func:`tools.reference.run_reference`).
 
+Every process also reports the CPU its lockstep loop used (all threads, and the loop's own
+thread), so the bench shows per tick where the time goes: world, agents, Zenoh's threads.
 Then, per N, the control step's CPU time: :func:`agent.step.agent_step` timed with the
 calling thread's CPU clock on the inputs of a reference run of the same scenario, and, on
-the same messages, the wire codec's encode and decode. The table shows medians over
-``--repeat`` runs; the ratio real/ceiling is the median of the per-repetition ratios (each
-pair ran back to back, alternating which went first). ``--json`` writes everything,
-with the machine and the date. ``python tools/bench.py`` runs it as a script.
+the same messages, the wire codec's encode and decode. ``--profile N`` adds a real run with
+the busiest agent's loop under cProfile (:mod:`tools.cpuprof`).
+
+The table shows medians over ``--repeat`` runs; the ratio real/ceiling is the median of the
+per-repetition ratios (each pair ran back to back, alternating which went first). A run that
+fails is run again (``--attempts``) and listed in ``failed_runs``. ``--json`` writes
+everything, with the machine and the date. ``python tools/bench.py`` runs it as a script.
 """
 
 from __future__ import annotations
