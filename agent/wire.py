@@ -291,6 +291,13 @@ def _finite(x: object) -> float:
 
 
 def _vector(values: object, size: int | None) -> np.ndarray:
-    if not isinstance(values, list) or (size is not None and len(values) != size):
+    if type(values) is not list or (size is not None and len(values) != size):
         raise WireError("wrong vector length")
-    return np.array([_finite(x) for x in values], dtype=float)
+    for x in values:
+        if type(x) is not float and type(x) is not int:
+            raise WireError("non-finite or non-numeric value")
+    # one sum checks every element for inf/nan (and rejects sums past 1e308: no physical
+    # quantity of a run is that large)
+    if not math.isfinite(sum(values)):
+        raise WireError("non-finite or non-numeric value")
+    return np.array(values, dtype=float)
