@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 LAWS = ("flocking", "target")
+LEADER_ESTIMATES = ("measured", "observer")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,8 @@ class AgentConfig:
     ``distances`` are the desired d_ij in that order (m). ``pinned`` is b_i: the agent
     measures the reference signals (v0 in flocking; it is the leader in target mode).
     ``initial_estimates`` (K, 2) are in the agent's working frame at t = 0.
+    ``leader_estimates`` (target leader only, one of ``LEADER_ESTIMATES``): what the leader
+    sends as its [v^_T, e^_T], see :mod:`agent.step`.
     """
 
     run_id: str
@@ -53,6 +56,7 @@ class AgentConfig:
     initial_estimates: tuple[tuple[float, float], ...]
     v_max: float | None = None
     w_max: float | None = None
+    leader_estimates: str = "measured"
 
     @property
     def n_estimates(self) -> int:

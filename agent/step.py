@@ -6,6 +6,16 @@ states are kept in the working frame; without a compass they are carried into th
 tick's body frame by the agent's own rotation w * dt (exact: the world holds w over the
 tick). Vectors received from neighbour j are in j's working frame and are turned into ours
 by the measured relative heading theta_j - theta_i (no compass) or not at all (compass).
+
+The target leader (Theorem 2) has no formation term: u_n = k_T e_T + v_T from its own
+measurements. What it sends as its estimates [v^_Tn, e^_Tn] is ``cfg.leader_estimates``:
+``observer`` runs the pinned observer as printed (b_n = 1, v^_Tn(0) = v_T(0));
+``measured`` sends the measured [v_T, e_T] themselves, predicted one tick ahead by forward
+Euler with [a_T, v_T - p_n']. The proof of Theorem 2 uses v^_Tn(t) = v_T(t) for all t and
+e^_Tn -> e_T; ``measured`` makes that hold at every tick. With ``observer`` at a finite dt
+the followers' one-step sgn moves outvote the leader's single pinning term (its four
+neighbours against b_n = 1), and the whole network settles in a limit cycle offset from the
+truth by many alpha dt (see the README). The followers' observers are the same in both.
 """
 
 from __future__ import annotations
@@ -50,10 +60,18 @@ class StepResult:
 
 
 def initial_state(cfg: AgentConfig, first: Sensing) -> AgentState:
-    """State at tick 0. A target leader starts its v_T estimate at v_T(0) (Theorem 2)."""
+    """State at tick 0.
+
+    A target leader starts its v_T estimate at v_T(0) (Theorem 2), and with
+    ``leader_estimates = "measured"`` its e_T estimate at e_T(0) too.
+    """
     estimates = np.array(cfg.initial_estimates, dtype=float).reshape(cfg.n_estimates, 2)
     if cfg.is_target_leader:
-        estimates[0] = _working_vectors(cfg, first, first.references)[0]
+        measured = _working_vectors(cfg, first, first.references)
+        if cfg.leader_estimates == "measured":
+            estimates = measured
+        else:
+            estimates[0] = measured[0]
     return AgentState(estimates=estimates, velocity=np.zeros(2))
 
 
@@ -119,15 +137,18 @@ def agent_step(
     nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
     nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
     refs = None if sensing.references is None else _working_vectors(cfg, sensing, sensing.references)
-    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
+    leader = cfg.is_target_leader
+    observes = not (leader and cfg.leader_estimates == "measured")
 
     est = state.estimates
-    est_rate = np.empty_like(est)
-    for k in range(cfg.n_estimates):
-        s = laws.consensus_sum(est[k], nbr_est[:, k, :], None if refs is None else refs[k])
-        est_rate[k] = -g.alpha[k] * sigma(s)
+    if observes:
+        sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
+        est_rate = np.empty_like(est)
+        for k in range(cfg.n_estimates):
+            s = laws.consensus_sum(est[k], nbr_est[:, k, :], None if refs is None else refs[k])
+            est_rate[k] = -g.alpha[k] * sigma(s)
 
-    if cfg.is_target_leader:
+    if leader:
         v_t, e_t = refs
         u = g.k_t * e_t + v_t
     else:
@@ -136,11 +157,13 @@ def agent_step(
     theta_tilde = laws.heading_error(u, heading)
     v = laws.clamp(laws.speed(u, theta_tilde), cfg.v_max)
     own_velocity = v * np.array([np.cos(heading), np.sin(heading)])
+    if leader:
+        # d/dt [v_T, e_T] = [a_T, v_T - p_n']
+        ref_rates = np.stack([_working_vectors(cfg, sensing, sensing.reference_rate), v_t - own_velocity])
 
     if cfg.theta_d_rate == "paper":
-        if cfg.is_target_leader:
-            accel = _working_vectors(cfg, sensing, sensing.reference_rate)
-            u_dot = accel + g.k_t * (refs[0] - own_velocity)
+        if leader:
+            u_dot = ref_rates[0] + g.k_t * ref_rates[1]
         else:
             u_dot = laws.formation_term_rate(p_ij, z, g.k_a, own_velocity, nbr_vel) + _estimate_feedthrough(
                 cfg, est_rate
@@ -152,7 +175,7 @@ def agent_step(
         theta_d_rate = 0.0
 
     w = laws.clamp(laws.turn_rate(theta_tilde, theta_d_rate, g.c), cfg.w_max)
-    next_est = est + cfg.dt * est_rate
+    next_est = est + cfg.dt * est_rate if observes else refs + cfg.dt * ref_rates
     if not cfg.compass:
         # Carry frame-attached vectors into the next tick's body frame.
         turn_back = laws.rotation(-w * cfg.dt).T

@@ -119,7 +119,7 @@ def launch_run(
             spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), "--connect", world_ep,
                                  "--listen", "tcp/127.0.0.1:0"])
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
-            codec = Codec(run_id, 1)
+            codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
             failure = _supervise(children, world, statuses, codec, on_status)
     except KeyboardInterrupt:

@@ -15,7 +15,16 @@ from world.sensing import measure
 
 
 class WorldModel:
-    """Ground truth of one run, advanced one lockstep tick at a time."""
+    """Ground truth of one run, advanced one lockstep tick at a time.
+
+    Attributes
+    ----------
+    poses : (N, 3)
+        [x m, y m, theta rad] of the current tick.
+    target : TargetState or None
+        The target at the current tick (target law only). It is advanced with the poses,
+        so an evading target reacts to where the agents are.
+    """
 
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
@@ -23,18 +32,39 @@ class WorldModel:
         self.noise_rng = np.random.default_rng([scenario.seed, 1])
         self.neighbours = [scenario.neighbours(i) for i in range(scenario.n)]
         self.pinned = np.array([i + 1 in scenario.pinned for i in range(scenario.n)])
+        self.target = None if scenario.target is None else scenario.target.start(self.poses, scenario.dt)
 
     def time(self, tick: int) -> float:
         return tick * self.scenario.dt
 
+    def _target_at(self, tick: int):
+        # The target is a state, not a function of time: only the current tick exists.
+        if tick != self.target.tick:
+            raise ValueError(f"the world is at tick {self.target.tick}, not {tick}")
+        return self.target
+
     def reference(self, tick: int) -> np.ndarray:
-        """World-frame reference signals (K, 2) of this tick: flocking [v0]."""
-        return self.scenario.v0.velocity(self.time(tick))[None, :]
+        """World-frame reference signals (K, 2) of this tick.
+
+        Flocking ``[v0]`` (m/s); target ``[v_T, e_T]`` (m/s, m) with e_T = p_T - p_leader.
+        """
+        if self.target is None:
+            return self.scenario.v0.velocity(self.time(tick))[None, :]
+        target = self._target_at(tick)
+        return np.stack([target.velocity, target.position - self.poses[self.scenario.leader - 1, :2]])
+
+    def reference_rate(self, tick: int) -> np.ndarray | None:
+        """The target's acceleration (2,) at this tick, world frame, m/s^2; None in flocking."""
+        return None if self.target is None else self._target_at(tick).acceleration
 
     def sense_all(self, tick: int) -> list[Sensing]:
-        """Every agent's measurements at ``tick`` (taken at the current poses)."""
+        """Every agent's measurements at ``tick`` (taken at the current poses).
+
+        Only pinned agents get the reference signals (and, for the target leader, the
+        target's acceleration); everybody else gets None for both.
+        """
         s, t = self.scenario, self.time(tick)
-        refs = self.reference(tick)
+        refs, rate = self.reference(tick), self.reference_rate(tick)
         return [
             measure(
                 self.poses,
@@ -44,6 +74,7 @@ class WorldModel:
                 t,
                 compass=s.compass,
                 references=refs if self.pinned[i] else None,
+                reference_rate=rate if self.pinned[i] else None,
                 noise=s.noise,
                 rng=self.noise_rng,
             )
@@ -56,7 +87,10 @@ class WorldModel:
         return clamp_inputs(raw, self.scenario.v_max, self.scenario.w_max)
 
     def advance(self, inputs: np.ndarray) -> None:
+        """Integrate every agent over one tick with ``inputs`` (N, 2), then the target."""
         self.poses = unicycle_step(self.poses, inputs, self.scenario.dt)
+        if self.target is not None:
+            self.target = self.scenario.target.advance(self.target, self.poses, self.scenario.dt)
 
     def estimates_in_world(self, commands: list[Command]) -> np.ndarray:
         """Agents' observer states (N, K, 2) of this tick, turned into the world frame."""

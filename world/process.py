@@ -48,7 +48,7 @@ def run_world(
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
     keys = Keys(run_id)
-    codec = Codec(run_id, 1)
+    codec = Codec(run_id, scenario.n_estimates)
     n = scenario.n
     if out is not None:
         scenario = prepare_run_folder(out, scenario, run_id, scenario.clock)
@@ -203,8 +203,9 @@ def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: floa
 
 def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
     d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
-    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
-    return {
+    # observer 0 is a velocity in both laws (v0, v_T)
+    obs = recorder.estimate_errors(slice(tick, tick + 1))[0, :, 0, :]
+    status = {
         "tick": tick,
         "ticks": ticks,
         "t": float(recorder.t[tick]),
@@ -213,3 +214,6 @@ def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
         "max_heading_error_rad": float(np.abs(recorder.heading_errors[tick]).max()),
         "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
     }
+    if recorder.target is not None:
+        status["target_error_m"] = float(np.hypot(*recorder.references[tick, 1]))
+    return status

@@ -20,6 +20,7 @@ import msgpack
 import numpy as np
 
 from agent.wire import Command
+from world.geometry import hull_depth
 from world.model import WorldModel
 from world.scenario import Scenario, scenario_to_toml
 
@@ -57,12 +58,17 @@ def prepare_run_folder(out: Path, scenario: Scenario, run_id: str, clock: str) -
 
 
 class Recorder:
-    """Collects one record per tick into arrays and a flushed raw log."""
+    """Collects one record per tick into arrays and a flushed raw log.
+
+    ``estimates`` (T, N, K, 2) and ``references`` (T, K, 2) hold every observer of the law
+    in the law's order (flocking [v0]; target [v_T, e_T]), world frame; ``target`` (T, 2)
+    the target's position (target law only).
+    """
 
     def __init__(self, world: WorldModel, out: Path | None, flush_every_s: float = 1.0):
         s = world.scenario
         self.world = world
-        t, n, k = s.ticks, s.n, world.reference(0).shape[0]
+        t, n, k = s.ticks, s.n, s.n_estimates
         self.count = 0
         self.t = np.zeros(t)
         self.poses = np.zeros((t, n, 3))
@@ -70,6 +76,7 @@ class Recorder:
         self.heading_errors = np.zeros((t, n))
         self.estimates = np.zeros((t, n, k, 2))
         self.references = np.zeros((t, k, 2))
+        self.target = np.zeros((t, 2)) if world.target is not None else None
         self._log = open(out / "log.msgpack", "wb") if out is not None else None
         self._packer = msgpack.Packer()
         self._flush_every = flush_every_s
@@ -84,18 +91,18 @@ class Recorder:
         self.heading_errors[tick] = [c.theta_tilde for c in commands]
         self.estimates[tick] = w.estimates_in_world(commands)
         self.references[tick] = w.reference(tick)
+        entry = {
+            "tick": tick,
+            "t": self.t[tick],
+            "poses": w.poses.ravel().tolist(),
+            "commands": [[c.sender, c.v, c.w, c.theta_tilde, *c.u.tolist(), *c.estimates.ravel().tolist()] for c in commands],
+        }
+        if self.target is not None:
+            self.target[tick] = w.target.position
+            entry["target"] = w.target.position.tolist()
         self.count = tick + 1
         if self._log is not None:
-            self._log.write(
-                self._packer.pack(
-                    {
-                        "tick": tick,
-                        "t": self.t[tick],
-                        "poses": w.poses.ravel().tolist(),
-                        "commands": [[c.sender, c.v, c.w, c.theta_tilde, *c.u.tolist(), *c.estimates.ravel().tolist()] for c in commands],
-                    }
-                )
-            )
+            self._log.write(self._packer.pack(entry))
             now = time.monotonic()
             if now - self._last_flush >= self._flush_every:
                 self._log.flush()
@@ -106,21 +113,49 @@ class Recorder:
             self._log.close()
             self._log = None
 
+    def estimate_errors(self, ticks: slice) -> np.ndarray:
+        """x^_i - x per agent and observer, (T, N, K, 2), world frame."""
+        return self.estimates[ticks] - self.references[ticks, None]
+
     def series(self) -> dict[str, np.ndarray]:
-        """The recorded series (only the ticks recorded so far)."""
+        """The recorded series (only the ticks recorded so far).
+
+        Always: ``t`` (T,) s, ``poses`` (T, N, 3), ``inputs`` (T, N, 2) [v, w],
+        ``edges`` (a, 2) 1-based, ``desired`` (N, 2) m, ``distance_errors`` (T, a) m,
+        ``heading_errors`` (T, N) rad.
+        Flocking: ``estimates`` (T, N, 2) v^_i, ``v0`` (T, 2), ``observer_errors``
+        (T, N, 2) v^_i - v0, m/s.
+        Target: ``estimates`` (T, N, 2, 2) [v^_Ti, e^_Ti], ``target`` (T, 2) p_T m,
+        ``target_velocity`` (T, 2) v_T m/s, ``target_errors`` (T, 2) e_T = p_T - p_leader m,
+        ``target_velocity_estimate_errors`` (T, N, 2) v^_Ti - v_T m/s,
+        ``target_offset_estimate_errors`` (T, N, 2) e^_Ti - e_T m.
+        """
         s, c = self.world.scenario, self.count
-        poses = self.poses[:c]
-        return {
-            "t": self.t[:c],
+        ticks = slice(0, c)
+        poses = self.poses[ticks]
+        errors = self.estimate_errors(ticks)
+        out = {
+            "t": self.t[ticks],
             "poses": poses,
-            "inputs": self.inputs[:c],
+            "inputs": self.inputs[ticks],
             "edges": s.edges + 1,
             "desired": s.desired,
             "distance_errors": edge_distance_errors(s, poses),
-            "heading_errors": self.heading_errors[:c],
-            "estimates": self.estimates[:c, :, 0, :],
-            "v0": self.references[:c, 0, :],
-            "observer_errors": self.estimates[:c, :, 0, :] - self.references[:c, None, 0, :],
+            "heading_errors": self.heading_errors[ticks],
+        }
+        if self.target is None:
+            return out | {
+                "estimates": self.estimates[ticks, :, 0, :],
+                "v0": self.references[ticks, 0, :],
+                "observer_errors": errors[:, :, 0, :],
+            }
+        return out | {
+            "estimates": self.estimates[ticks],
+            "target": self.target[ticks],
+            "target_velocity": self.references[ticks, 0, :],
+            "target_errors": self.references[ticks, 1, :],
+            "target_velocity_estimate_errors": errors[:, :, 0, :],
+            "target_offset_estimate_errors": errors[:, :, 1, :],
         }
 
 
@@ -139,9 +174,9 @@ def all_pairs_errors(poses: np.ndarray, desired: np.ndarray) -> np.ndarray:
     return np.abs(actual - wanted)
 
 
-def settle_time(t: np.ndarray, errors: np.ndarray, tolerance: float) -> float | None:
-    """First time after which max |errors| stays below tolerance; None if it never does."""
-    bad = np.nonzero(np.max(np.abs(errors), axis=1) >= tolerance)[0]
+def first_time_staying(t: np.ndarray, good: np.ndarray) -> float | None:
+    """First time after which ``good`` (T,) bool holds to the end; None if it is false at the end."""
+    bad = np.nonzero(~good)[0]
     if bad.size == 0:
         return float(t[0])
     if bad[-1] + 1 >= t.size:
@@ -149,16 +184,26 @@ def settle_time(t: np.ndarray, errors: np.ndarray, tolerance: float) -> float | 
     return float(t[bad[-1] + 1])
 
 
+def settle_time(t: np.ndarray, errors: np.ndarray, tolerance: float) -> float | None:
+    """First time after which max |errors| stays below tolerance; None if it never does."""
+    return first_time_staying(t, np.max(np.abs(errors), axis=1) < tolerance)
+
+
+def target_inside_hull(scenario: Scenario, series: dict[str, np.ndarray]) -> np.ndarray:
+    """Per tick, whether p_T is strictly inside conv{p_followers}, (T,) bool."""
+    followers = series["poses"][:, scenario.followers, :2]
+    return np.array([hull_depth(p, f) > 0.0 for p, f in zip(series["target"], followers)])
+
+
 def compute_metrics(scenario: Scenario, series: dict[str, np.ndarray]) -> dict:
     """The metrics of a run from its series (see the README for each key)."""
     t = series["t"]
     final = -1
-    obs_norm = np.linalg.norm(series["observer_errors"], axis=-1)
     last_5s = t >= t[-1] - 5.0
     pairs = all_pairs_errors(series["poses"][final], scenario.desired)
     edge_final = float(np.max(np.abs(series["distance_errors"][final])))
     flipped = edge_final < scenario.tolerance and float(pairs.max()) >= scenario.tolerance
-    return {
+    common = {
         "scenario": scenario.name,
         "n": scenario.n,
         "a": scenario.a,
@@ -168,12 +213,32 @@ def compute_metrics(scenario: Scenario, series: dict[str, np.ndarray]) -> dict:
         "tolerance_m": scenario.tolerance,
         "final_max_abs_distance_error_m": edge_final,
         "final_max_abs_heading_error_rad": float(np.max(np.abs(series["heading_errors"][final]))),
-        "final_max_observer_error_mps": float(obs_norm[final].max()),
-        "last_5s_max_observer_error_mps": float(obs_norm[last_5s].max()),
-        "observer_chatter_floor_mps": scenario.gains.alpha[0] * scenario.dt,
         "settle_time_s": settle_time(t, series["distance_errors"], scenario.tolerance),
         "final_max_abs_all_pairs_error_m": float(pairs.max()),
         "flipped_framework": bool(flipped),
+    }
+    alpha, dt = scenario.gains.alpha, scenario.dt
+    if scenario.law == "flocking":
+        obs_norm = np.linalg.norm(series["observer_errors"], axis=-1)
+        return common | {
+            "final_max_observer_error_mps": float(obs_norm[final].max()),
+            "last_5s_max_observer_error_mps": float(obs_norm[last_5s].max()),
+            "observer_chatter_floor_mps": alpha[0] * dt,
+        }
+    vel_norm = np.linalg.norm(series["target_velocity_estimate_errors"], axis=-1)
+    off_norm = np.linalg.norm(series["target_offset_estimate_errors"], axis=-1)
+    inside = target_inside_hull(scenario, series)
+    return common | {
+        "final_target_error_m": float(np.hypot(*series["target_errors"][final])),
+        "target_inside_hull": bool(inside[final]),
+        "time_target_inside_hull_s": first_time_staying(t, inside),
+        "final_max_target_velocity_estimate_error_mps": float(vel_norm[final].max()),
+        "final_max_target_offset_estimate_error_m": float(off_norm[final].max()),
+        "last_5s_max_target_velocity_estimate_error_mps": float(vel_norm[last_5s].max()),
+        "last_5s_max_target_offset_estimate_error_m": float(off_norm[last_5s].max()),
+        # one observer step: the scale of the sliding-mode chattering of each observer
+        "target_velocity_chatter_floor_mps": alpha[0] * dt,
+        "target_offset_chatter_floor_m": alpha[1] * dt,
     }
 
 

@@ -16,13 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.config import AgentConfig, Gains
+from agent.config import LAWS, LEADER_ESTIMATES, AgentConfig, Gains
 from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
+from world.geometry import hull_depth
 from world.sensing import NoiseModel
-from world.signals import VELOCITY_PROFILES
+from world.signals import TARGET_MODELS, VELOCITY_PROFILES
 
 CLOCKS = ("lockstep",)
-LAWS = ("flocking",)
+# How deep (relative to the formation's size) p*_leader must be inside the followers' hull to
+# count as strictly inside: guards against a leader placed on an edge passing on rounding.
+HULL_STRICTNESS = 1e-9
 
 
 class ScenarioError(ValueError):
@@ -40,8 +43,19 @@ class Scenario:
     edges : (a, 2)
         0-based (i, j) with i < j, in file order.
     initial_poses : (n, 3) or None
-        Explicit [x m, y m, theta rad]; None means draw from ``initial_box`` with ``seed``.
-    initial_box : ((xmin, xmax), (ymin, ymax)) m, used when initial_poses is None.
+        Explicit [x m, y m, theta rad]; None means draw positions with ``seed``, uniformly
+        from ``initial_box`` or, when ``initial_jitter`` is set, from the square
+        p*_i + initial_offset +- initial_jitter of each agent. Headings uniform in (-pi, pi].
+    initial_box : ((xmin, xmax), (ymin, ymax)) m.
+    initial_jitter : float or None
+        m, half-width of each agent's square around its desired position.
+    initial_offset : (dx, dy) m, where the jittered formation is placed (p* + offset).
+    initial_estimates : (n, K, 2)
+        Observer states at t = 0, world frame: flocking K = 1 [v^]; target K = 2
+        [v^_T, e^_T] (the leader's v^_T is replaced by v_T(0), as Theorem 2 requires).
+    v0 : velocity profile (flocking) or None.
+    target : target model (target law) or None.
+    pinned : 1-based ids with b_i = 1: who knows v0 (flocking); ``(leader,)`` (target).
     """
 
     source: str
@@ -59,10 +73,14 @@ class Scenario:
     observer_epsilon: float
     theta_d_rate: str
     compass: bool
-    v0: object
+    leader_estimates: str
+    v0: object | None
+    target: object | None
     pinned: tuple[int, ...]
     initial_poses: np.ndarray | None
     initial_box: tuple[tuple[float, float], tuple[float, float]]
+    initial_jitter: float | None
+    initial_offset: tuple[float, float]
     initial_estimates: np.ndarray
     v_max: float | None
     w_max: float | None
@@ -90,9 +108,71 @@ class Scenario:
         return np.hypot(diff[:, 0], diff[:, 1])
 
     @property
+    def n_estimates(self) -> int:
+        """K, the number of 2-vector observers per agent (flocking 1, target 2)."""
+        return self.initial_estimates.shape[1]
+
+    @property
     def gamma0(self) -> float:
-        """sup ||dv0/dt||, computed from the v0 profile (PAPER_NOTES 2), m/s^2."""
+        """sup ||dv0/dt||, computed from the v0 profile (PAPER_NOTES 2), m/s^2. Flocking only."""
         return self.v0.acceleration_bound()
+
+    @property
+    def leader(self) -> int:
+        """The 1-based id of the agent that measures the target. Target law only."""
+        return self.pinned[0]
+
+    @property
+    def followers(self) -> np.ndarray:
+        """0-based indices of every agent but the leader, ascending. Target law only."""
+        return np.delete(np.arange(self.n), self.leader - 1)
+
+    @property
+    def gamma_t1(self) -> float:
+        """gamma_T1 >= sup ||p_T''||, from the target model, m/s^2 (alpha1 must exceed it)."""
+        return self.target.acceleration_bound()
+
+    def leader_hull_depth(self) -> float:
+        """How far p*_leader is inside conv{p*_followers}, m (> 0: strictly inside)."""
+        return hull_depth(self.desired[self.leader - 1], self.desired[self.followers])
+
+    def initial_target_offset_bound(self) -> float:
+        """An upper bound on ||e_T(0)|| = ||p_T(0) - p_leader(0)||, m.
+
+        Exact for explicit initial poses; otherwise the farthest corner of the region the
+        leader's position is drawn from, so that the bound holds for every seed.
+        """
+        poses = self.resolved_initial_poses()
+        p_t = self.target.start(poses, self.dt).position
+        if self.initial_poses is not None:
+            return float(np.hypot(*(p_t - poses[self.leader - 1, :2])))
+        lo, hi = (corner[self.leader - 1] for corner in self.initial_region())
+        corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        return float(np.hypot(*(corners - p_t).T).max())
+
+    def gamma_t2_bound(self) -> float | None:
+        """A bound on sup ||de_T/dt||, m/s (alpha2 must exceed sup ||de_T/dt||); None if unknown.
+
+        The leader's closed loop alone decides e_T: with u_n = v_T + k_T e_T and
+        p_n' = B(theta~_n) u_n, where B(x) = cos x Rot(x), ||B|| = |cos x|, ||I - B|| = |sin x|,
+
+            de_T/dt = (I - B) v_T - k_T B e_T,
+            ||de_T/dt|| <= |sin theta~_n| V + k_T |cos theta~_n| ||e_T|| <= sqrt(V^2 + (k_T E)^2),
+
+        V = sup ||v_T|| (target model) and E = sup ||e_T||. Without actuator limits the
+        heading error decays as theta~_n' = -c theta~_n, so d||e_T||/dt <= V |sin theta~_n| <=
+        V pi e^{-c t} and E <= ||e_T(0)|| + pi V / c. This is the continuous-time bound of the
+        exact theta_d rate ("paper"); the backward-difference rate follows it to O(dt). With
+        v_max, ||p_n'|| <= v_max gives the cruder V + v_max whatever the heading does; with
+        only w_max the heading error need not decay and no bound is given.
+        """
+        speed = self.target.speed_bound()
+        if self.v_max is not None:
+            return speed + self.v_max
+        if self.w_max is not None:
+            return None
+        e_sup = self.initial_target_offset_bound() + math.pi * speed / self.gains.c
+        return math.hypot(speed, self.gains.k_t * e_sup)
 
     def neighbours(self, agent: int) -> np.ndarray:
         """0-based neighbour indices of 0-based ``agent``, ascending."""
@@ -110,10 +190,17 @@ class Scenario:
         if self.initial_poses is not None:
             return self.initial_poses
         rng = np.random.default_rng([self.seed, 0])
-        (x0, x1), (y0, y1) = self.initial_box
-        xy = rng.uniform([x0, y0], [x1, y1], size=(self.n, 2))
+        xy = rng.uniform(*self.initial_region(), size=(self.n, 2))
         theta = rng.uniform(-math.pi, math.pi, size=self.n)
         return np.column_stack([xy, theta])
+
+    def initial_region(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners (n, 2) of the square each agent's position is drawn from, m."""
+        if self.initial_jitter is not None:
+            centre = self.desired + np.asarray(self.initial_offset)
+            return centre - self.initial_jitter, centre + self.initial_jitter
+        (x0, x1), (y0, y1) = self.initial_box
+        return np.tile([x0, y0], (self.n, 1)), np.tile([x1, y1], (self.n, 1))
 
     def agent_config(self, agent_id: int, run_id: str) -> AgentConfig:
         """Agent ``agent_id`` (1-based)'s own part: neighbours, distances, gains, rights."""
@@ -131,6 +218,7 @@ class Scenario:
             observer_epsilon=self.observer_epsilon,
             theta_d_rate=self.theta_d_rate,
             compass=self.compass,
+            leader_estimates=self.leader_estimates,
             pinned=agent_id in self.pinned,
             dt=self.dt,
             initial_estimates=tuple(tuple(float(x) for x in e) for e in self.initial_estimates[i]),
@@ -227,6 +315,13 @@ class _Table:
             raise self.fail(key, f"expected a table, got {value!r}")
         return _Table(value, f"{self.where}.{key}" if self.where else key, self.source)
 
+    def pair(self, key: str) -> tuple[float, float]:
+        value = self.raw(key)
+        ok = isinstance(value, list) and len(value) == 2
+        if not ok or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in value):
+            raise self.fail(key, f"expected [x, y], two finite numbers, got {value!r}")
+        return float(value[0]), float(value[1])
+
     def matrix(self, key: str, columns: int, rows: int | None = None) -> np.ndarray:
         value = self.raw(key)
         if value is None:
@@ -311,11 +406,18 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         )
 
     gains_t = top.table("gains")
-    gains = Gains(
-        k_a=gains_t.number("k_a", positive=True),
-        c=gains_t.number("c", positive=True),
-        alpha=(gains_t.number("alpha", positive=True),),
-    )
+    k_a, c = gains_t.number("k_a", positive=True), gains_t.number("c", positive=True)
+    if law == "flocking":
+        gains = Gains(k_a=k_a, c=c, alpha=(gains_t.number("alpha", positive=True),))
+    else:
+        if gains_t.has("alpha"):
+            raise gains_t.fail("alpha", "law 'target' has two observers: give alpha1 (for v_T) and alpha2 (for e_T)")
+        gains = Gains(
+            k_a=k_a,
+            c=c,
+            alpha=(gains_t.number("alpha1", positive=True), gains_t.number("alpha2", positive=True)),
+            k_t=gains_t.number("k_t", positive=True),
+        )
     gains_t.reject_unknown()
 
     obs = top.table("observer", required=False)
@@ -323,6 +425,12 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     epsilon = obs.number("epsilon", 1e-2, positive=True)
     theta_d_rate = obs.string("theta_d_rate", "paper", THETA_D_RATE_MODES)
     compass = obs.boolean("compass", observer == "sign")
+    if law == "target":
+        leader_estimates = obs.string("leader_estimates", "measured", LEADER_ESTIMATES)
+    elif obs.has("leader_estimates"):
+        raise obs.fail("leader_estimates", "only for law = \"target\"")
+    else:
+        leader_estimates = "measured"
     obs.reject_unknown()
     if observer == "sign" and not compass:
         raise obs.fail(
@@ -331,40 +439,76 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         )
 
     max_degree = int(np.bincount(edges.ravel(), minlength=n).max())
-    if observer == "boundary" and gains.alpha[0] * dt * (max_degree + 1) >= epsilon:
-        warnings.append(
-            f"{source}: observer.epsilon: {epsilon:g} is not wider than one Euler step of the observer "
-            f"(alpha dt (degree + 1) = {gains.alpha[0] * dt * (max_degree + 1):g}): it will chatter like 'unit'"
-        )
+    for name, alpha in zip(("alpha",) if law == "flocking" else ("alpha1", "alpha2"), gains.alpha):
+        if observer == "boundary" and alpha * dt * (max_degree + 1) >= epsilon:
+            warnings.append(
+                f"{source}: observer.epsilon: {epsilon:g} is not wider than one Euler step of the observer "
+                f"({name} dt (degree + 1) = {alpha * dt * (max_degree + 1):g}): it will chatter like 'unit'"
+            )
 
-    v0_t = top.table("v0")
-    profile_name = v0_t.string("profile", choices=tuple(VELOCITY_PROFILES))
-    pinned = _read_ids(v0_t, "known_by", n)
-    if not pinned:
-        raise v0_t.fail("known_by", "no agent knows v0 (Theorem 1 needs at least one)")
-    v0 = _read_profile(v0_t, VELOCITY_PROFILES[profile_name], profile_name)
-    v0_t.reject_unknown()
-    gamma0 = v0.acceleration_bound()
-    if not gains.alpha[0] > gamma0:
-        warnings.append(
-            f"{source}: gains.alpha: alpha = {gains.alpha[0]:g} <= gamma0 = sup||dv0/dt|| = {gamma0:g} m/s^2: "
-            "Theorem 1's condition fails"
-        )
+    v0, target = None, None
+    if law == "flocking":
+        if top.has("target"):
+            raise top.fail("target", "a [target] table needs law = \"target\"")
+        v0_t = top.table("v0")
+        profile_name = v0_t.string("profile", choices=tuple(VELOCITY_PROFILES))
+        pinned = _read_ids(v0_t, "known_by", n)
+        if not pinned:
+            raise v0_t.fail("known_by", "no agent knows v0 (Theorem 1 needs at least one)")
+        v0 = _read_profile(v0_t, VELOCITY_PROFILES[profile_name], profile_name)
+        v0_t.reject_unknown()
+        gamma0 = v0.acceleration_bound()
+        if not gains.alpha[0] > gamma0:
+            warnings.append(
+                f"{source}: gains.alpha: alpha = {gains.alpha[0]:g} <= gamma0 = sup||dv0/dt|| = {gamma0:g} m/s^2: "
+                "Theorem 1's condition fails"
+            )
+    else:
+        if top.has("v0"):
+            raise top.fail("v0", "law 'target' has no v0: the leader measures the target ([target] table)")
+        target_t = top.table("target")
+        leader = target_t.integer("leader")
+        if not 1 <= leader <= n:
+            raise target_t.fail("leader", f"agent {leader} does not exist (the agents are 1..{n})")
+        if n < 4:
+            raise formation.fail("positions", f"law 'target' needs at least 3 followers around the leader, got n = {n}")
+        model_name = target_t.string("model", choices=tuple(TARGET_MODELS))
+        target = _read_profile(target_t, TARGET_MODELS[model_name], model_name)
+        target_t.reject_unknown()
+        pinned = (leader,)
+        followers = np.delete(desired, leader - 1, axis=0)
+        depth = hull_depth(desired[leader - 1], followers)
+        if not depth > HULL_STRICTNESS * float(np.ptp(desired, axis=0).max()):
+            raise target_t.fail(
+                "leader",
+                f"p*_{leader} = {desired[leader - 1].tolist()} is not strictly inside the convex hull of the "
+                "followers' desired positions: Theorem 2 needs p*_n in conv{p*_1..p*_(n-1)}, or the formation "
+                "cannot end up around the target",
+            )
 
     initial = top.table("initial", required=False)
-    poses, box = None, ((-0.3, 0.3), (-0.3, 0.3))
+    poses, box, jitter, offset = None, ((-0.3, 0.3), (-0.3, 0.3)), None, (0.0, 0.0)
+    given = [key for key in ("poses", "box", "jitter") if initial.has(key)]
+    if len(given) > 1:
+        raise initial.fail(given[1], f"give only one of poses, box, jitter (got {', '.join(given)})")
+    if initial.has("offset") and not initial.has("jitter"):
+        raise initial.fail("offset", "only with jitter (it places the jittered formation)")
     if initial.has("poses"):
-        if initial.has("box"):
-            raise initial.fail("box", "give either poses or box, not both")
         poses = initial.matrix("poses", 3, rows=n)
     elif initial.has("box"):
         b = initial.matrix("box", 2, rows=2)
         if not (b[0, 0] < b[0, 1] and b[1, 0] < b[1, 1]):
             raise initial.fail("box", f"expected [[xmin, xmax], [ymin, ymax]] with min < max, got {b.tolist()}")
         box = ((float(b[0, 0]), float(b[0, 1])), (float(b[1, 0]), float(b[1, 1])))
-    estimates = np.zeros((n, 1, 2))
+    elif initial.has("jitter"):
+        jitter = initial.number("jitter", positive=True)
+        if initial.has("offset"):
+            offset = initial.pair("offset")
+    k = 1 if law == "flocking" else 2
+    estimates = np.zeros((n, k, 2))
     if initial.has("estimates"):
-        estimates = initial.matrix("estimates", 2, rows=n).reshape(n, 1, 2)
+        # one row per agent: flocking [v^x, v^y]; target [v^_Tx, v^_Ty, e^_Tx, e^_Ty]
+        estimates = initial.matrix("estimates", 2 * k, rows=n).reshape(n, k, 2)
     initial.reject_unknown()
 
     limits = top.table("limits", required=False)
@@ -381,7 +525,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     noise_t.reject_unknown()
     top.reject_unknown()
 
-    return Scenario(
+    scenario = Scenario(
         source=source,
         name=name,
         law=law,
@@ -397,10 +541,14 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         observer_epsilon=epsilon,
         theta_d_rate=theta_d_rate,
         compass=compass,
+        leader_estimates=leader_estimates,
         v0=v0,
+        target=target,
         pinned=pinned,
         initial_poses=poses,
         initial_box=box,
+        initial_jitter=jitter,
+        initial_offset=offset,
         initial_estimates=estimates,
         v_max=v_max,
         w_max=w_max,
@@ -408,6 +556,32 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         rigidity_rank=rank,
         warnings=tuple(warnings),
     )
+    if law == "target":
+        scenario = _replace(scenario, warnings=scenario.warnings + _target_warnings(scenario))
+    return scenario
+
+
+def _target_warnings(s: Scenario) -> tuple[str, ...]:
+    """Theorem 2's observer-gain conditions, checked against what the target model allows."""
+    out = []
+    alpha1, alpha2 = s.gains.alpha
+    if not alpha1 > s.gamma_t1:
+        out.append(
+            f"{s.source}: gains.alpha1: alpha1 = {alpha1:g} <= gamma_T1 = sup||p_T''|| = {s.gamma_t1:g} m/s^2: "
+            "Theorem 2's condition alpha1 > gamma_T1 fails"
+        )
+    bound = s.gamma_t2_bound()
+    if bound is None:
+        out.append(
+            f"{s.source}: gains.alpha2: no bound on sup||de_T/dt|| with w_max alone (the heading error need not "
+            "decay): alpha2 > sup||de_T/dt|| is not verified"
+        )
+    elif not alpha2 > bound:
+        out.append(
+            f"{s.source}: gains.alpha2: alpha2 = {alpha2:g} <= {bound:.4g} m/s, the bound on sup||de_T/dt||: "
+            "Theorem 2's condition alpha2 > sup||de_T/dt|| is not guaranteed (the bound is sufficient, not tight)"
+        )
+    return tuple(out)
 
 
 def _read_ids(table: _Table, key: str, n: int) -> tuple[int, ...]:
@@ -494,8 +668,11 @@ def _read_profile(table: _Table, cls, name: str):
         if table.has(f.name):
             kwargs[f.name] = table.number(f.name)
         elif f.default is MISSING:
-            raise table.fail(f.name, f"missing (profile {name!r} needs it)")
-    return cls(**kwargs)
+            raise table.fail(f.name, f"missing ({name!r} needs it)")
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise table.fail(None, f"{name}: {exc}") from None
 
 
 
@@ -514,18 +691,24 @@ def scenario_to_dict(s: Scenario) -> dict:
         "seed": s.seed,
         "tolerance": s.tolerance,
         "formation": {"positions": s.desired.tolist(), "edges": (s.edges + 1).tolist()},
-        "gains": {"c": s.gains.c, "k_a": s.gains.k_a, "alpha": s.gains.alpha[0]},
+        "gains": _gains_to_dict(s),
         "observer": {
             "kind": s.observer,
             "epsilon": s.observer_epsilon,
             "theta_d_rate": s.theta_d_rate,
             "compass": s.compass,
-        },
-        "v0": {"profile": _profile_name(s.v0), **{f.name: getattr(s.v0, f.name) for f in fields(s.v0)}, "known_by": list(s.pinned)},
-        "initial": {"estimates": s.initial_estimates[:, 0, :].tolist()},
+        }
+        | ({"leader_estimates": s.leader_estimates} if s.law == "target" else {}),
+        "initial": {"estimates": s.initial_estimates.reshape(s.n, -1).tolist()},
     }
+    if s.law == "flocking":
+        data["v0"] = {"profile": _registered_name(s.v0, VELOCITY_PROFILES), **_fields(s.v0), "known_by": list(s.pinned)}
+    else:
+        data["target"] = {"leader": s.leader, "model": _registered_name(s.target, TARGET_MODELS), **_fields(s.target)}
     if s.initial_poses is not None:
         data["initial"]["poses"] = s.initial_poses.tolist()
+    elif s.initial_jitter is not None:
+        data["initial"] |= {"jitter": s.initial_jitter, "offset": list(s.initial_offset)}
     else:
         data["initial"]["box"] = [list(s.initial_box[0]), list(s.initial_box[1])]
     limits = {k: v for k, v in (("v_max", s.v_max), ("w_max", s.w_max)) if v is not None}
@@ -536,8 +719,19 @@ def scenario_to_dict(s: Scenario) -> dict:
     return data
 
 
-def _profile_name(profile) -> str:
-    return next(name for name, cls in VELOCITY_PROFILES.items() if isinstance(profile, cls))
+def _gains_to_dict(s: Scenario) -> dict:
+    g = s.gains
+    if s.law == "flocking":
+        return {"c": g.c, "k_a": g.k_a, "alpha": g.alpha[0]}
+    return {"c": g.c, "k_a": g.k_a, "k_t": g.k_t, "alpha1": g.alpha[0], "alpha2": g.alpha[1]}
+
+
+def _fields(obj) -> dict:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+def _registered_name(obj, registry: dict) -> str:
+    return next(name for name, cls in registry.items() if isinstance(obj, cls))
 
 
 def scenario_to_toml(s: Scenario) -> str:
