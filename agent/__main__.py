@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         "ticks": report.ticks,
         "stop": report.stop_reason,
         "keys_received": sorted(report.keys_received),
+        "references_received": report.references_received,
         "rejected": dict(report.rejected),
         "cpu_s": time.process_time(),
         "usage": usage,  # peak RSS and CPU so far, read while this agent is still alive

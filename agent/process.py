@@ -36,10 +36,14 @@ class _Silence(Exception):
 
 @dataclass
 class AgentReport:
+    """What the agent saw; ``references_received`` counts sensing messages that carried
+    reference signals (v0, or the target's), which only pinned agents may get."""
+
     agent_id: int
     ticks: int = 0
     stop_reason: str = ""
     keys_received: set[str] = field(default_factory=set)
+    references_received: int = 0
     rejected: Counter = field(default_factory=Counter)
     lockstep_cpu_start: tuple[float, float] | None = None  # cpu_times() when tick 0 began
 
@@ -112,6 +116,8 @@ def run_agent(
             return None
         if kind is Kind.STOP:
             report.stop_reason = body
+        elif kind is Kind.SENSE and (body.references is not None or body.reference_rate is not None):
+            report.references_received += 1
         return source, kind, tick, body
 
     # --- readiness ------------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import sys
 from contextlib import contextmanager
+from dataclasses import fields
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -56,13 +57,32 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
     table.add_row("agents n", str(s.n))
     table.add_row("edges a", f"{s.a} (2n - 3 = {2 * s.n - 3})")
     table.add_row("rank R(p*)", f"{s.rigidity_rank} (2n - 3 = {2 * s.n - 3}): infinitesimally rigid")
-    table.add_row("knows v0", ", ".join(map(str, s.pinned)))
-    cond = "holds" if s.gains.alpha[0] > s.gamma0 else "FAILS"
-    table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
+    if s.law == "flocking":
+        table.add_row("knows v0", ", ".join(map(str, s.pinned)))
+        cond = "holds" if s.gains.alpha[0] > s.gamma0 else "FAILS"
+        table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
+    else:
+        _target_rows(table, s)
     table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
     table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
     console.print(table)
     console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
+
+
+def _target_rows(table: Table, s: Scenario) -> None:
+    alpha1, alpha2 = s.gains.alpha
+    model = ", ".join(f"{f.name} = {getattr(s.target, f.name):g}" for f in fields(s.target))
+    table.add_row("leader (measures the target)", f"agent {s.leader}; sends its {s.leader_estimates} v_T, e_T")
+    table.add_row("target model", f"{s.target_model} ({model})")
+    table.add_row("p*_leader in conv(p*_followers)", f"strictly inside, {s.leader_hull_depth():.4g} m from the boundary")
+    cond = "holds" if alpha1 > s.gamma_t1 else "FAILS"
+    table.add_row("gamma_T1 = sup|p_T''|", f"{s.gamma_t1:.6g} m/s^2 vs alpha1 = {alpha1:g}: alpha1 > gamma_T1 {cond}")
+    bound = s.gamma_t2_bound()
+    if bound is None:
+        table.add_row("bound on sup|de_T/dt|", f"none with w_max alone: alpha2 = {alpha2:g} not verified")
+    else:
+        cond = "holds" if alpha2 > bound else "NOT GUARANTEED"
+        table.add_row("bound on sup|de_T/dt|", f"{bound:.4g} m/s vs alpha2 = {alpha2:g}: alpha2 > bound {cond}")
 
 
 def _progress() -> Progress:

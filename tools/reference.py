@@ -39,18 +39,13 @@ def run_reference(scenario: Scenario, out: Path | None, run_id: str = "reference
             if states is None:
                 states = [initial_state(c, s) for c, s in zip(configs, sensings)]
                 messages = [outgoing_estimate(c, st, 0) for c, st in zip(configs, states)]
-            results = []
-            for i, cfg in enumerate(configs):
-                nbr = [messages[j] for j in neighbours[i]]
-                results.append(
-                    agent_step(
-                        cfg,
-                        states[i],
-                        sensings[i],
-                        np.stack([m.estimates for m in nbr]),
-                        np.stack([m.velocity for m in nbr]),
-                    )
-                )
+            # every agent's message once, then each agent's neighbours by index
+            estimates = np.stack([m.estimates for m in messages])
+            velocities = np.stack([m.velocity for m in messages])
+            results = [
+                agent_step(cfg, states[i], sensings[i], estimates[neighbours[i]], velocities[neighbours[i]])
+                for i, cfg in enumerate(configs)
+            ]
             states = [r.state for r in results]
             messages = [r.estimate for r in results]
             commands = [r.command for r in results]

@@ -61,3 +61,30 @@ def hull_depth(point: np.ndarray, points: np.ndarray) -> float:
     # signed distance of the point to each edge's line, positive on the inner (left) side
     cross = edge[:, 0] * (point[1] - a[:, 1]) - edge[:, 1] * (point[0] - a[:, 0])
     return float(np.min(cross / np.hypot(edge[:, 0], edge[:, 1])))
+
+
+def strictly_inside(points: np.ndarray, sets: np.ndarray) -> np.ndarray:
+    """Whether each point is strictly inside the convex hull of its own set, vectorised.
+
+    A point p is strictly inside conv(S) iff no line through p has all of S on one side,
+    i.e. iff the directions from p to the points of S leave no angular gap of pi or more.
+    Points of S on top of p are ignored (p = s is interior iff s is not a vertex, and then
+    dropping s does not change the hull).
+
+    Parameters
+    ----------
+    points : (T, 2)
+    sets : (T, m, 2)
+
+    Returns
+    -------
+    (T,) bool
+    """
+    d = sets - points[:, None, :]
+    angles = np.arctan2(d[..., 1], d[..., 0])
+    same = (d[..., 0] == 0.0) & (d[..., 1] == 0.0)
+    # give a coincident point the angle of another one: it then opens no gap
+    other = angles[np.arange(angles.shape[0]), np.argmax(~same, axis=1)]
+    angles = np.sort(np.where(same, other[:, None], angles), axis=1)
+    gaps = np.concatenate([np.diff(angles, axis=1), (angles[:, :1] + 2.0 * math.pi) - angles[:, -1:]], axis=1)
+    return (gaps.max(axis=1) < math.pi) & ~same.all(axis=1)

@@ -20,7 +20,7 @@ import msgpack
 import numpy as np
 
 from agent.wire import Command
-from world.geometry import hull_depth
+from world.geometry import strictly_inside
 from world.model import WorldModel
 from world.scenario import Scenario, scenario_to_toml
 
@@ -191,8 +191,7 @@ def settle_time(t: np.ndarray, errors: np.ndarray, tolerance: float) -> float | 
 
 def target_inside_hull(scenario: Scenario, series: dict[str, np.ndarray]) -> np.ndarray:
     """Per tick, whether p_T is strictly inside conv{p_followers}, (T,) bool."""
-    followers = series["poses"][:, scenario.followers, :2]
-    return np.array([hull_depth(p, f) > 0.0 for p, f in zip(series["target"], followers)])
+    return strictly_inside(series["target"], series["poses"][:, scenario.followers, :2])
 
 
 def compute_metrics(scenario: Scenario, series: dict[str, np.ndarray]) -> dict:

@@ -128,6 +128,11 @@ class Scenario:
         return np.delete(np.arange(self.n), self.leader - 1)
 
     @property
+    def target_model(self) -> str:
+        """The target model's name in ``TARGET_MODELS``. Target law only."""
+        return _registered_name(self.target, TARGET_MODELS)
+
+    @property
     def gamma_t1(self) -> float:
         """gamma_T1 >= sup ||p_T''||, from the target model, m/s^2 (alpha1 must exceed it)."""
         return self.target.acceleration_bound()
@@ -704,7 +709,7 @@ def scenario_to_dict(s: Scenario) -> dict:
     if s.law == "flocking":
         data["v0"] = {"profile": _registered_name(s.v0, VELOCITY_PROFILES), **_fields(s.v0), "known_by": list(s.pinned)}
     else:
-        data["target"] = {"leader": s.leader, "model": _registered_name(s.target, TARGET_MODELS), **_fields(s.target)}
+        data["target"] = {"leader": s.leader, "model": s.target_model, **_fields(s.target)}
     if s.initial_poses is not None:
         data["initial"]["poses"] = s.initial_poses.tolist()
     elif s.initial_jitter is not None:
