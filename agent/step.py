@@ -13,9 +13,11 @@ measurements. What it sends as its estimates [v^_Tn, e^_Tn] is ``cfg.leader_esti
 ``measured`` sends the measured [v_T, e_T] themselves, predicted one tick ahead by forward
 Euler with [a_T, v_T - p_n']. The proof of Theorem 2 uses v^_Tn(t) = v_T(t) for all t and
 e^_Tn -> e_T; ``measured`` makes that hold at every tick. With ``observer`` at a finite dt
-the followers' one-step sgn moves outvote the leader's single pinning term (its four
-neighbours against b_n = 1), and the whole network settles in a limit cycle offset from the
-truth by many alpha dt (see the README). The followers' observers are the same in both.
+the neighbours' one-step sgn moves outvote the leader's single pinning term (four
+neighbours against b_n = 1) and the network settles in a limit cycle offset from the truth:
+on paper-target the estimate errors stay near 14 alpha1 dt and 10 alpha2 dt and the edges
+about 1.8 cm off, against 3.5 alpha1 dt, 3 alpha2 dt and 1 mm with ``measured``. The
+followers' observers are the same in both.
 """
 
 from __future__ import annotations
