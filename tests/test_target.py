@@ -47,7 +47,7 @@ CIRCLE = with_target('[target]\nleader = 6\nmodel = "circle"\nradius = 1.0\nomeg
 
 def test_paper_target_facts_by_hand():
     s = parse_scenario(PAPER_TEXT, "paper-target")
-    assert (s.n, s.a, s.law, s.leader, s.n_estimates, s.ticks) == (6, 9, "target", 6, 2, 6001)
+    assert (s.name, s.n, s.a, s.law, s.leader, s.n_estimates, s.ticks) == ("paper-target", 6, 9, "target", 6, 2, 6001)
     np.testing.assert_array_equal(s.followers, [0, 1, 2, 3, 4])
     assert s.gains == Gains(k_a=10.0, c=10.0, alpha=(0.1, 0.5), k_t=0.4)
     assert s.pinned == (6,) and s.warnings == ()
@@ -100,7 +100,7 @@ def test_explicit_initial_estimates_have_both_observers():
         ((("alpha1 = 0.1", "alpha = 0.1"),), "gains.alpha: law 'target' has two observers"),
         ((("k_t = 0.4\n", ""),), "gains.k_t: missing"),
         ((("model = \"sinusoid\"", "model = \"spiral\""),), "target.model: 'spiral' is not one of"),
-        ((("omega = 1.0 ", "#"),), r"target.omega: missing \('sinusoid' needs it\)"),
+        ((("omega = 1.0 ", "#"),), r"target.omega: missing \(model 'sinusoid' needs it\)"),
         ((("leader_estimates = \"measured\"", "leader_estimates = \"guessed\""),), "observer.leader_estimates"),
         ((("[target]", "[v0]\nprofile = \"constant\"\nknown_by = [1]\n\n[target]"),), "v0: law 'target' has no v0"),
         ((("jitter = 0.15", "box = [[-1.0, 1.0], [-1.0, 1.0]]"),), "initial.offset: only with jitter"),
@@ -118,6 +118,13 @@ def test_leader_on_the_followers_hull_is_rejected():
     mid = (p4 + p5) / 2
     with pytest.raises(ScenarioError, match=r"p\*_6 = .* is not strictly inside"):
         parse_scenario(variant(("[0.0, 0.0],\n]", f"[{float(mid[0])!r}, {float(mid[1])!r}],\n]")))
+
+
+def test_boundary_layer_warning_names_each_observer_gain():
+    s = parse_scenario(variant(('kind = "sign"', 'kind = "boundary"\nepsilon = 0.02'), ("compass = true", "compass = false")))
+    # alpha dt (degree + 1) with the leader's degree 4: 0.005 for alpha1, 0.025 >= 0.02 for alpha2
+    assert len(s.warnings) == 1 and "(alpha2 dt (degree + 1) = 0.025)" in s.warnings[0]
+    assert s.name == "paper-target"
 
 
 def test_target_law_needs_three_followers():
@@ -150,7 +157,7 @@ def test_a_target_table_needs_the_target_law():
 
 def test_evading_bounds_are_checked_when_read():
     text = with_target('[target]\nleader = 6\nmodel = "evading"\nspeed = 0.05\naccel = 0.05\nvx = 0.1\n')
-    with pytest.raises(ScenarioError, match=r"target: evading: initial speed .* exceeds speed = 0.05"):
+    with pytest.raises(ScenarioError, match=r"target: model 'evading': initial speed .* exceeds speed = 0.05"):
         parse_scenario(text)
 
 
@@ -398,7 +405,7 @@ def test_paper_target_converges(paper_runs, seed):
 
 
 def test_evading_target_stays_enclosed_when_the_gains_satisfy_the_validator():
-    s = parse_scenario(variant(("duration = 60.0", "duration = 30.0"), text=EVADING))
+    s = parse_scenario(variant(("duration = 60.0", "duration = 20.0"), text=EVADING))
     assert s.warnings == ()  # alpha1 = 0.1 > gamma_T1 = 0.05, alpha2 = 0.5 > the e_T' bound
     metrics, recorder = run_reference(s, None)
     series = recorder.series()

@@ -52,7 +52,8 @@ class Scenario:
     initial_offset : (dx, dy) m, where the jittered formation is placed (p* + offset).
     initial_estimates : (n, K, 2)
         Observer states at t = 0, world frame: flocking K = 1 [v^]; target K = 2
-        [v^_T, e^_T] (the leader's v^_T is replaced by v_T(0), as Theorem 2 requires).
+        [v^_T, e^_T]. The target leader starts from its measurements instead: v^_T(0) =
+        v_T(0) as Theorem 2 requires, and e^_T(0) = e_T(0) too when it sends measurements.
     v0 : velocity profile (flocking) or None.
     target : target model (target law) or None.
     pinned : 1-based ids with b_i = 1: who knows v0 (flocking); ``(leader,)`` (target).
@@ -444,11 +445,11 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         )
 
     max_degree = int(np.bincount(edges.ravel(), minlength=n).max())
-    for name, alpha in zip(("alpha",) if law == "flocking" else ("alpha1", "alpha2"), gains.alpha):
+    for gain, alpha in zip(("alpha",) if law == "flocking" else ("alpha1", "alpha2"), gains.alpha):
         if observer == "boundary" and alpha * dt * (max_degree + 1) >= epsilon:
             warnings.append(
                 f"{source}: observer.epsilon: {epsilon:g} is not wider than one Euler step of the observer "
-                f"({name} dt (degree + 1) = {alpha * dt * (max_degree + 1):g}): it will chatter like 'unit'"
+                f"({gain} dt (degree + 1) = {alpha * dt * (max_degree + 1):g}): it will chatter like 'unit'"
             )
 
     v0, target = None, None
@@ -478,7 +479,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         if n < 4:
             raise formation.fail("positions", f"law 'target' needs at least 3 followers around the leader, got n = {n}")
         model_name = target_t.string("model", choices=tuple(TARGET_MODELS))
-        target = _read_profile(target_t, TARGET_MODELS[model_name], model_name)
+        target = _read_profile(target_t, TARGET_MODELS[model_name], model_name, "model")
         target_t.reject_unknown()
         pinned = (leader,)
         followers = np.delete(desired, leader - 1, axis=0)
@@ -667,17 +668,17 @@ def _check_rigidity(formation: _Table, desired: np.ndarray, edges: np.ndarray) -
     return rank
 
 
-def _read_profile(table: _Table, cls, name: str):
+def _read_profile(table: _Table, cls, name: str, what: str = "profile"):
     kwargs = {}
     for f in fields(cls):
         if table.has(f.name):
             kwargs[f.name] = table.number(f.name)
         elif f.default is MISSING:
-            raise table.fail(f.name, f"missing ({name!r} needs it)")
+            raise table.fail(f.name, f"missing ({what} {name!r} needs it)")
     try:
         return cls(**kwargs)
     except ValueError as exc:
-        raise table.fail(None, f"{name}: {exc}") from None
+        raise table.fail(None, f"{what} {name!r}: {exc}") from None
 
 
 
