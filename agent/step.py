@@ -13,12 +13,11 @@ measurements. What it sends as its estimates [v^_Tn, e^_Tn] is ``cfg.leader_esti
 ``measured`` sends the measured [v_T, e_T] themselves, predicted one tick ahead by forward
 Euler with [a_T, v_T - p_n']. The proof of Theorem 2 uses v^_Tn(t) = v_T(t) for all t and
 e^_Tn -> e_T; ``measured`` makes both hold at every tick, up to the O(dt^2) of the
-prediction. With ``observer`` at a finite dt
-the neighbours' one-step sgn moves outvote the leader's single pinning term (four
-neighbours against b_n = 1) and the network settles in a limit cycle offset from the truth:
-on paper-target the estimate errors stay near 14 alpha1 dt and 10 alpha2 dt and the edges
-about 1.8 cm off, against 3.5 alpha1 dt, 3 alpha2 dt and 1 mm with ``measured``. The
-followers' observers are the same in both.
+prediction. With ``observer`` at a finite dt the neighbours' one-step sgn moves outvote
+the leader's single pinning term (four neighbours against b_n = 1) and the network locks
+into a limit cycle offset from the truth: on paper-target the estimate errors stay near
+14 alpha1 dt and 10 alpha2 dt and the edges about 1.8 cm off, against 3.5 alpha1 dt,
+1.4-2.8 alpha2 dt and 1 mm with ``measured``. The followers' observers are the same in both.
 """
 
 from __future__ import annotations

@@ -9,11 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rich.console import Console
 from typer.testing import CliRunner
 
 from agent.config import AgentConfig, Gains
 from agent.step import AgentState, agent_step, initial_state
 from agent.wire import Sensing
+from tools import live, report
 from tools.cli import app
 from tools.launcher import launch_run
 from tools.reference import run_reference
@@ -364,6 +366,22 @@ def test_distributed_lockstep_equals_the_reference_and_followers_never_see_the_t
         allowed = {f"zflock/{run_id}/sense/{i}"} | {f"zflock/{run_id}/est/{j}" for j in cfg.neighbours}
         assert set(summary["keys_received"]) <= allowed
         assert summary["references_received"] == (s.ticks if i == 6 else 0), i
+
+    # the report of a target run: paths with the target, errors with both target observers
+    run = report.load_run(tmp_path / "run")
+    assert [run.agent_label(k) for k in (5, 6)] == ["agent 5", "agent 6 (leader)"]
+    written = report.write_report(run).written
+    assert {p.name for p in written} == {"paths.png", "errors.png"}
+
+
+def test_live_view_of_a_target_run_shows_e_t():
+    frame = {"tick": 9, "ticks": 100, "t": 0.09, "ticks_per_s": 300.0, "max_distance_error_m": 0.01,
+             "max_heading_error_rad": 0.1, "max_observer_error_mps": 0.002, "target_error_m": 0.0042}
+    console = Console(record=True, width=100, file=open("/dev/null", "w"))
+    console.print(live.render_frame(frame))
+    text = console.export_text()
+    assert "|e_T| 4.20 mm" in " ".join(text.split())
+    assert "max |v^_Ti - v_T|" in text and "v0" not in text
 
 
 @pytest.fixture(scope="module")

@@ -123,8 +123,9 @@ def render_frame(frame: dict, title: str = "zflock") -> RenderableType:
 
     Reads ``tick``, ``ticks``, ``t`` s, ``ticks_per_s``, ``max_distance_error_m`` m,
     ``max_heading_error_rad`` rad, ``max_observer_error_mps`` m/s, and when present
-    ``processes`` (role -> state), ``history`` (recent max distance errors, m), ``age_s``,
-    ``ended`` and ``rejected``. Pure: the same frame renders the same panel.
+    ``target_error_m`` m (target runs), ``processes`` (role -> state), ``history`` (recent
+    max distance errors, m), ``age_s``, ``ended`` and ``rejected``. Pure: the same frame
+    renders the same panel.
     """
     table = Table(show_header=False, box=None, pad_edge=False)
     table.add_column(style="bold", no_wrap=True)
@@ -142,7 +143,11 @@ def render_frame(frame: dict, title: str = "zflock") -> RenderableType:
             error.append(f"   {trend}", style="cyan")
         table.add_row("max |e_ij|", error)
         table.add_row("max |theta~_i|", f"{frame['max_heading_error_rad']:.4g} rad")
-        table.add_row("max |v^_i - v0|", f"{frame['max_observer_error_mps']:.4g} m/s")
+        if "target_error_m" in frame:  # a target run: observer 0 estimates v_T
+            table.add_row("|e_T|", f"{frame['target_error_m'] * 1000:.2f} mm")
+            table.add_row("max |v^_Ti - v_T|", f"{frame['max_observer_error_mps']:.4g} m/s")
+        else:
+            table.add_row("max |v^_i - v0|", f"{frame['max_observer_error_mps']:.4g} m/s")
         rate = frame.get("ticks_per_s", 0.0)
         speed = f"  ({rate * t / tick:.2f}x real time)" if tick > 0 and t > 0 else ""
         table.add_row("tick rate", f"{rate:.0f} ticks/s{speed}")

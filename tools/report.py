@@ -13,7 +13,7 @@ Figures, written into the run folder:
     ``target``) shows the target's path and the followers' hull at the end instead.
 ``errors.png``
     e_ij(t) per edge, theta~_i(t) and ||v^_i - v0|| per agent on one time axis: the paper's
-    Fig. 3.
+    Fig. 3. A target run has ||v^_Ti - v_T|| and ||e^_Ti - e_T|| in place of the last panel.
 ``faults.png``, ``realtime.png``
     Per-link deliveries and message ages, loop jitter and missed deadlines. Runs carry no
     such data yet (fault injection and the realtime clock do not record it), so these are
@@ -38,6 +38,8 @@ import typer
 from rich.console import Console, Group
 from rich.table import Table
 from rich.text import Text
+
+from world.geometry import convex_hull
 
 DPI = 200
 PAPER_FONT_PT = 8
@@ -87,8 +89,15 @@ class Run:
     def n(self) -> int:
         return self.series["poses"].shape[1]
 
+    @property
+    def leader(self) -> int:
+        """The target leader's 1-based id (the last agent when the scenario does not say)."""
+        return self.scenario.get("target", {}).get("leader", self.n)
+
     def agent_label(self, agent: int) -> str:
-        """``agent k``, marked when it is one of the agents that know v0 (1-based ``agent``)."""
+        """``agent k``, marked when it knows v0 or is the target leader (1-based ``agent``)."""
+        if "target" in self.series:
+            return f"agent {agent}" + (" (leader)" if agent == self.leader else "")
         pinned = self.scenario.get("v0", {}).get("known_by", [])
         return f"agent {agent}" + (" (knows $v_0$)" if agent in pinned else "")
 
@@ -239,7 +248,7 @@ def plot_paths(run: Run, path: Path) -> Path:
             ax.plot(*desired.T, color="0.2", ls=(0, (4, 2)), lw=1.0, label="desired centroid path")
         ax.plot(*centroid.T, color="black", lw=1.4, label="centroid")
         if target is not None:
-            _draw_target(ax, poses[-1], target)
+            _draw_target(ax, np.delete(poses[-1], run.leader - 1, axis=0), target)
         _draw_formation(ax, poses[0], edges, colors, length, filled=False, zorder=3)
         _draw_formation(ax, poses[-1], edges, colors, length, filled=True, zorder=5)
         for k in (0, -1):
@@ -257,34 +266,14 @@ def plot_paths(run: Run, path: Path) -> Path:
     return path
 
 
-def _draw_target(ax, final_poses: np.ndarray, target: np.ndarray) -> None:
-    """Target path (T, 2) m and the hull of the followers (agents 1..N-1) at the end."""
+def _draw_target(ax, followers: np.ndarray, target: np.ndarray) -> None:
+    """Target path (T, 2) m and the hull of the followers' final poses (N - 1, 3)."""
     from matplotlib.patches import Polygon
 
     ax.plot(*target.T, color="crimson", lw=1.2, ls=(0, (1, 1)), label="target")
     ax.plot(*target[-1], marker="*", color="crimson", ms=8, zorder=7)
-    hull = convex_hull(final_poses[:-1, :2])
+    hull = convex_hull(followers[:, :2])
     ax.add_patch(Polygon(hull, closed=True, fc="crimson", alpha=0.08, ec="crimson", lw=0.6, label="followers' hull (end)"))
-
-
-def _turn(o, a, b) -> float:
-    """z of (a - o) x (b - o): > 0 for a left turn."""
-    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-
-def convex_hull(points: np.ndarray) -> np.ndarray:
-    """Vertices (h, 2) of the convex hull of ``points`` (m, 2), counter-clockwise."""
-    pts = sorted(map(tuple, np.asarray(points, dtype=float)))
-
-    def half(seq):
-        out: list[tuple[float, float]] = []
-        for p in seq:
-            while len(out) >= 2 and _turn(out[-2], out[-1], p) <= 0:
-                out.pop()
-            out.append(p)
-        return out[:-1]
-
-    return np.array(half(pts) + half(reversed(pts)))
 
 
 def plot_errors(run: Run, path: Path) -> Path:
@@ -300,10 +289,16 @@ def plot_errors(run: Run, path: Path) -> Path:
     panels = [
         (s["distance_errors"], [_edge_label(i, j, sep) for i, j in edges], r"$e_{ij}$ [m]", None),
         (s["heading_errors"], agents, r"$\tilde\theta_i$ [rad]", colors),
-        (np.linalg.norm(s["observer_errors"], axis=-1), agents, r"$\|\hat v_i - v_0\|$ [m/s]", colors),
     ]
+    if "target_velocity_estimate_errors" in s:
+        panels += [
+            (np.linalg.norm(s["target_velocity_estimate_errors"], axis=-1), agents, r"$\|\hat v_{Ti} - v_T\|$ [m/s]", colors),
+            (np.linalg.norm(s["target_offset_estimate_errors"], axis=-1), agents, r"$\|\hat e_{Ti} - e_T\|$ [m]", colors),
+        ]
+    else:
+        panels.append((np.linalg.norm(s["observer_errors"], axis=-1), agents, r"$\|\hat v_i - v_0\|$ [m/s]", colors))
     with plt.rc_context(_style()):
-        fig, axes = plt.subplots(3, 1, figsize=(4.6, 5.2), sharex=True, layout="constrained")
+        fig, axes = plt.subplots(len(panels), 1, figsize=(4.6, 1.7 * len(panels) + 0.1), sharex=True, layout="constrained")
         for ax, (values, labels, ylabel, cols) in zip(axes, panels):
             show_legend = len(labels) <= MAX_LEGEND_ENTRIES
             for k in range(values.shape[1]):
@@ -498,6 +493,12 @@ SUMMARY_ROWS = [
     ("final max |v^ - v0|", "final_max_observer_error_mps", "{:.4g} m/s"),
     ("last 5 s max |v^ - v0|", "last_5s_max_observer_error_mps", "{:.4g} m/s"),
     ("observer chatter floor alpha*dt", "observer_chatter_floor_mps", "{:.4g} m/s"),
+    ("final |e_T|", "final_target_error_m", "{:.4g} m"),
+    ("target inside the followers' hull since", "time_target_inside_hull_s", "{:.2f} s"),
+    ("final max |v^_T - v_T|", "final_max_target_velocity_estimate_error_mps", "{:.4g} m/s"),
+    ("last 5 s max |v^_T - v_T|", "last_5s_max_target_velocity_estimate_error_mps", "{:.4g} m/s"),
+    ("final max |e^_T - e_T|", "final_max_target_offset_estimate_error_m", "{:.4g} m"),
+    ("last 5 s max |e^_T - e_T|", "last_5s_max_target_offset_estimate_error_m", "{:.4g} m"),
     ("settle time", "settle_time_s", "{:.2f} s"),
     ("ticks", "ticks", "{}"),
     ("ticks/s (lockstep loop)", "ticks_per_s", "{:.0f}"),
