@@ -54,6 +54,8 @@ class Scenario:
         Observer states at t = 0, world frame: flocking K = 1 [v^]; target K = 2
         [v^_T, e^_T]. The target leader starts from its measurements instead: v^_T(0) =
         v_T(0) as Theorem 2 requires, and e^_T(0) = e_T(0) too when it sends measurements.
+    leader_estimates : str
+        Target law: what the leader sends as its estimates (see :mod:`agent.step`).
     v0 : velocity profile (flocking) or None.
     target : target model (target law) or None.
     pinned : 1-based ids with b_i = 1: who knows v0 (flocking); ``(leader,)`` (target).
