@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import zenoh
 
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, load_fault_plan
-from agent.lifecycle import die_with_parent, end_on_signals
+from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.transport import ZenohTransport, zenoh_config
 
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with zenoh.open(conf) as session, ZenohTransport(session, reliable=not args.best_effort) as transport:
             report = run_agent(cfg, transport, faults=faults)
+            lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
+            usage = process_usage()
     except AgentError as exc:
         print(str(exc), file=sys.stderr)
         return 1
@@ -59,7 +62,12 @@ def main(argv: list[str] | None = None) -> int:
         "ticks": report.ticks,
         "stop": report.stop_reason,
         "keys_received": sorted(report.keys_received),
+        "references_received": report.references_received,
         "rejected": dict(report.rejected),
+        "repeated": report.repeated,
+        "cpu_s": time.process_time(),
+        "usage": usage,  # peak RSS and CPU so far, read while this agent is still alive
+        "lockstep_cpu_s": lockstep_cpu,
     }
     print(json.dumps(summary), flush=True)
     return 0 if report.stop_reason == "end of run" else 1

@@ -19,6 +19,7 @@ import numpy as np
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
 from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
+from agent.lifecycle import cpu_times
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
@@ -38,11 +39,17 @@ class _Silence(Exception):
 
 @dataclass
 class AgentReport:
+    """What the agent saw; ``references_received`` counts sensing messages that carried
+    reference signals (v0, or the target's), which only pinned agents may get."""
+
     agent_id: int
     ticks: int = 0
     stop_reason: str = ""
     keys_received: set[str] = field(default_factory=set)
+    references_received: int = 0
     rejected: Counter = field(default_factory=Counter)
+    repeated: int = 0  # copies of messages already held or used (lockstep repeats them)
+    lockstep_cpu_start: tuple[float, float] | None = None  # cpu_times() when tick 0 began
 
 
 def run_agent(
@@ -91,6 +98,7 @@ def run_agent(
     # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
     estimates: dict[int, dict] = {j: {} for j in neighbours}
     oldest_useful = {j: 0 for j in neighbours}
+    newest_sense = [-1]  # the newest tick whose sensing arrived
     world_seen = False
 
     def receive(timeout: float):
@@ -126,11 +134,20 @@ def run_agent(
             report.rejected["sender"] += 1
             return None
         if kind is Kind.ESTIMATE:
-            if tick >= oldest_useful[source]:
+            if tick < oldest_useful[source] or tick in estimates[source]:
+                report.repeated += 1  # a repeat (or a copy) of a tick already held or used
+            else:
                 estimates[source][tick] = body
             return None
         if kind is Kind.STOP:
             report.stop_reason = body
+        elif kind is Kind.SENSE:
+            if tick <= newest_sense[0]:
+                report.repeated += 1  # the world repeats a tick's sensing while it waits
+                return None
+            newest_sense[0] = tick
+            if body.references is not None or body.reference_rate is not None:
+                report.references_received += 1
         return source, kind, tick, body
 
     last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
@@ -191,6 +208,7 @@ def run_agent(
 
     # --- lockstep -------------------------------------------------------------------
     inbox_view = AgentInbox(cfg, faults)
+    report.lockstep_cpu_start = cpu_times()
     state = initial_state(cfg, first)
     estimate = outgoing_estimate(cfg, state, 0)
     command = None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import signal
 import sys
+from contextlib import contextmanager
+from dataclasses import fields
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -12,11 +14,14 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from tools.bench import bench
+from tools.report import report_app, report_or_exit, summary
 from world.scenario import Scenario, ScenarioError, builtin_names, load_scenario
 
 DEFAULT_SCENARIO = "paper-flocking"
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed formation control over Zenoh.")
+app.add_typer(report_app)  # report, export, view
 console = Console(highlight=False)
 
 ScenarioArg = Annotated[
@@ -27,6 +32,7 @@ SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="override the sce
 FaultsOpt = Annotated[
     Optional[Path], typer.Option("--faults", help="fault plan TOML ([faults] table); replaces the scenario's")
 ]
+ReportOpt = Annotated[bool, typer.Option("--report", help="draw the run's figures at the end (zflock report)")]
 
 
 def _load(source: str, seed: int | None, faults: Path | None = None) -> Scenario:
@@ -58,40 +64,32 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
     table.add_row("agents n", str(s.n))
     table.add_row("edges a", f"{s.a} (2n - 3 = {2 * s.n - 3})")
     table.add_row("rank R(p*)", f"{s.rigidity_rank} (2n - 3 = {2 * s.n - 3}): infinitesimally rigid")
-    table.add_row("knows v0", ", ".join(map(str, s.pinned)))
-    cond = "holds" if s.gains.alpha[0] > s.gamma0 else "FAILS"
-    table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
+    if s.law == "flocking":
+        table.add_row("knows v0", ", ".join(map(str, s.pinned)))
+        cond = "holds" if s.gains.alpha[0] > s.gamma0 else "FAILS"
+        table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
+    else:
+        _target_rows(table, s)
     table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
     table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
     console.print(table)
     console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
 
 
-def _summary(metrics: dict, out: Path) -> None:
-    table = Table(title=f"{metrics.get('scenario', '')}: {out}", show_header=False, box=None)
-    rows = [
-        ("final max |e_ij| (edges)", "final_max_abs_distance_error_m", "{:.4g} m"),
-        ("final max |e_ij| (all pairs)", "final_max_abs_all_pairs_error_m", "{:.4g} m"),
-        ("final max |theta~|", "final_max_abs_heading_error_rad", "{:.4g} rad"),
-        ("final max |v^ - v0|", "final_max_observer_error_mps", "{:.4g} m/s"),
-        ("settle time", "settle_time_s", "{:.2f} s"),
-        ("ticks", "ticks", "{}"),
-        ("ticks/s (lockstep loop)", "ticks_per_s", "{:.0f}"),
-        ("wall time", "wall_s", "{:.2f} s"),
-        ("speed-up over real time", "speedup_over_realtime", "{:.2f}x"),
-    ]
-    for label, key, fmt in rows:
-        if key in metrics:
-            value = metrics[key]
-            table.add_row(label, "never (within the run)" if value is None else fmt.format(value))
-    console.print(table)
-    if "faults" in metrics:
-        _fault_summary(metrics["faults"])
-    if metrics.get("flipped_framework"):
-        console.print(
-            "note: every edge length is right but some non-edge distance is not: the formation converged "
-            "to a flipped (ambiguous) framework, a reflection of part of p* (minimal rigidity allows it)."
-        )
+def _target_rows(table: Table, s: Scenario) -> None:
+    alpha1, alpha2 = s.gains.alpha
+    model = ", ".join(f"{f.name} = {getattr(s.target, f.name):g}" for f in fields(s.target))
+    table.add_row("leader (measures the target)", f"agent {s.leader}; sends its {s.leader_estimates} v_T, e_T")
+    table.add_row("target model", f"{s.target_model} ({model})")
+    table.add_row("p*_leader in conv(p*_followers)", f"strictly inside, {s.leader_hull_depth():.4g} m from the boundary")
+    cond = "holds" if alpha1 > s.gamma_t1 else "FAILS"
+    table.add_row("gamma_T1 = sup|p_T''|", f"{s.gamma_t1:.6g} m/s^2 vs alpha1 = {alpha1:g}: alpha1 > gamma_T1 {cond}")
+    bound = s.gamma_t2_bound()
+    if bound is None:
+        table.add_row("bound on sup|de_T/dt|", f"none with w_max alone: alpha2 = {alpha2:g} not verified")
+    else:
+        cond = "holds" if alpha2 > bound else "NOT GUARANTEED"
+        table.add_row("bound on sup|de_T/dt|", f"{bound:.4g} m/s vs alpha2 = {alpha2:g}: alpha2 > bound {cond}")
 
 
 def _fault_summary(ledger: dict) -> None:
@@ -124,6 +122,8 @@ def run(
     out: OutOpt = None,
     seed: SeedOpt = None,
     faults: FaultsOpt = None,
+    report: ReportOpt = False,
+    live: Annotated[bool, typer.Option("--live", help="show live errors, tick rate and process health")] = False,
 ) -> None:
     """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback."""
     from tools.launcher import launch_run
@@ -131,6 +131,28 @@ def run(
     s = _load(scenario, seed, faults)
     folder = _out(out, s)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    with _status_display(s, live) as on_status:
+        result = launch_run(s, scenario, folder, on_status=on_status)
+    if not result.ok:
+        typer.echo(f"error: run failed: {result.failure}", err=True)
+        typer.echo(f"logs: {folder / 'logs'}", err=True)
+        raise typer.Exit(1)
+    console.print(summary(result.metrics, folder))
+    if "faults" in result.metrics:
+        _fault_summary(result.metrics["faults"])
+    if report:
+        report_or_exit(folder, show_summary=False)
+
+
+@contextmanager
+def _status_display(s: Scenario, live: bool):
+    """The ``on_status`` callback of a run: the live panel, or a progress bar."""
+    if live:
+        from tools.live import live_view
+
+        with live_view(console, f"zflock run {s.name} ({s.n} agents + world)") as on_status:
+            yield on_status
+        return
     with _progress() as progress:
         task = progress.add_task(f"{s.name} ({s.n} agents + world)", total=s.ticks, info="starting")
 
@@ -141,12 +163,7 @@ def run(
             )
             progress.update(task, completed=status["tick"] + 1, info=info)
 
-        result = launch_run(s, scenario, folder, on_status=on_status)
-    if not result.ok:
-        typer.echo(f"error: run failed: {result.failure}", err=True)
-        typer.echo(f"logs: {folder / 'logs'}", err=True)
-        raise typer.Exit(1)
-    _summary(result.metrics, folder)
+        yield on_status
 
 
 @app.command()
@@ -155,6 +172,7 @@ def reference(
     out: OutOpt = None,
     seed: SeedOpt = None,
     faults: FaultsOpt = None,
+    report: ReportOpt = False,
 ) -> None:
     """Run a scenario in this one process with the same agent and world functions, no Zenoh."""
     from tools.reference import run_reference
@@ -164,7 +182,11 @@ def reference(
     with _progress() as progress:
         task = progress.add_task(f"{s.name} (reference)", total=s.ticks, info="")
         metrics, _ = run_reference(s, folder, progress=lambda tick, total: progress.update(task, completed=tick))
-    _summary(metrics, folder)
+    console.print(summary(metrics, folder))
+    if "faults" in metrics:
+        _fault_summary(metrics["faults"])
+    if report:
+        report_or_exit(folder, show_summary=False)
 
 
 @app.command()
@@ -343,6 +365,9 @@ def list_scenarios() -> None:
     """List the built-in scenarios."""
     for name in builtin_names():
         console.print(name)
+
+
+app.command("bench")(bench)
 
 
 def _sigterm_as_interrupt(signum, frame):

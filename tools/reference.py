@@ -55,9 +55,12 @@ def run_reference(
                 for i, (c, st) in enumerate(zip(configs, states)):
                     sent[i][0] = outgoing_estimate(c, st, 0)
             commands = []
+            oldest = [tick + 1] * scenario.n  # per sender, the oldest estimate still held by someone
             for i, cfg in enumerate(configs):
                 sensed[i][tick] = sensings[i]
                 use = inboxes[i].at(tick)
+                for j, seq in zip(cfg.neighbours, use.estimates):
+                    oldest[j - 1] = min(oldest[j - 1], 0 if seq is None else seq)
                 if use.frozen:
                     estimate, command = frozen_beat(cfg, sent[i][tick], last_command[i], tick)
                 else:
@@ -69,8 +72,12 @@ def run_reference(
                 sent[i][tick + 1] = estimate
                 commands_in[i][tick] = command
                 commands.append(command)
-            applied = applied_commands(commands, command_inbox.at(tick), commands_in)
-            inputs = world.inputs_of(applied)
+                sensed[i] = {t: v for t, v in sensed[i].items() if t >= use.sense}
+            applied_ticks = command_inbox.at(tick)
+            inputs = world.inputs_of(applied_commands(commands, applied_ticks, commands_in))
+            for i, seq in enumerate(applied_ticks):
+                commands_in[i] = {t: c for t, c in commands_in[i].items() if seq is None or t >= seq}
+                sent[i] = {t: m for t, m in sent[i].items() if t >= oldest[i]}
             recorder.record(tick, commands, inputs)
             world.advance(inputs)
             if progress is not None and tick % 100 == 0:

@@ -18,6 +18,7 @@ import numpy as np
 
 from agent.faults import Faults, fault_ledger, run_links
 from agent.inbox import CommandInbox, applied_commands
+from agent.lifecycle import cpu_since, cpu_times
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -47,7 +48,7 @@ def run_world(
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
-    stop_grace_s: float = 5.0,
+    departure_timeout_s: float = 10.0,
     repeat_s: float = 0.02,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
@@ -56,7 +57,7 @@ def run_world(
     agents it has not heard, and it repeats STOP until the agents have left: over a lossy
     link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
-    codec = Codec(run_id, 1)
+    codec = Codec(run_id, scenario.n_estimates)
     n = scenario.n
     if out is not None:
         scenario = prepare_run_folder(out, scenario, run_id, scenario.clock)
@@ -93,6 +94,7 @@ def run_world(
             if is_alive:
                 alive.add(agent)
             elif agent in alive:
+                alive.discard(agent)
                 raise WorldError(f"agent {agent} disappeared (liveliness token dropped)")
             return None
         try:
@@ -141,9 +143,12 @@ def run_world(
 
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
+        loop_cpu_start = cpu_times()
         last_status = loop_start
         # commands[i - 1][tick]: agent i's commands from the one applied last on
         commands: list[dict[int, object]] = [{} for _ in agent_ids]
+        repeated = 0  # copies of commands already received
+
         def distribute(from_tick: int, plan_toml: str) -> None:
             """Send a change to every agent until each has acknowledged it."""
             change = codec.fault_change(from_tick, plan_toml)
@@ -187,6 +192,8 @@ def run_world(
                 if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1]:
                     commands[sender - 1][tick] = body
                     silent_until = time.monotonic() + silence_timeout_s
+                elif kind is Kind.COMMAND:
+                    repeated += 1  # agents repeat their last command while they wait
             ordered = [c[tick] for c in commands]
             use = command_inbox.at(tick)
             inputs = world.inputs_of(applied_commands(ordered, use, commands))
@@ -199,6 +206,7 @@ def run_world(
                 send_status(codec.status(tick, _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))))
                 last_status = now
         loop_s = time.perf_counter() - loop_start
+        loop_cpu = cpu_since(loop_cpu_start)
     except WorldError as exc:
         failure = str(exc)
     finally:
@@ -209,7 +217,8 @@ def run_world(
         for request in live.pending:
             send_reply(codec.fault_reply(request[0], {"error": f"the run ended at tick {tick} before tick {request[3]}"}))
         recorder.close()
-        _await_exits(inbox, alive, stop_grace_s, repeat_s, lambda i: send_sense[i](stop))
+
+    _await_departures(inbox, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
 
     if failure is not None:
         if recorder.count > 0:
@@ -222,9 +231,11 @@ def run_world(
         "ready_s": ready_s,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
+        "loop_cpu_s": loop_cpu,
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
-        "processes": [{"role": "world", "pid": os.getpid()}]
+        "repeated_messages": repeated,
+        "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }
     if faults.active:
@@ -232,27 +243,34 @@ def run_world(
     return write_results(out, scenario, recorder, extra)
 
 
-def _await_exits(inbox: queue.SimpleQueue, alive: set[int], grace_s: float, repeat_s: float, resend) -> None:
-    """Keep the world's liveliness token until every live agent has left after STOP (at most
-    ``grace_s``), repeating STOP to them every ``repeat_s``: an agent that saw the token drop
-    before STOP would report the world as lost, since Zenoh does not order liveliness
-    against data, and a STOP can be lost on a lossy link."""
-    deadline = time.monotonic() + grace_s
-    while alive and time.monotonic() < deadline:
+def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: float, repeat_s: float, resend) -> None:
+    """Return once every agent that announced itself has left (its liveliness token is
+    gone; agents leave on STOP), or after ``timeout_s``; STOP goes again (``resend(i)``) to
+    the agents still there every ``repeat_s``, since on a lossy link it can be lost.
+
+    The world leaves last: an agent that sees the world's token drop treats it as the world
+    dying, and over Zenoh that drop can overtake the STOP sent just before it."""
+    deadline = time.monotonic() + timeout_s
+    while alive:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return
         try:
-            source, payload = inbox.get(timeout=max(0.0, min(repeat_s, deadline - time.monotonic())))
+            source, payload = inbox.get(timeout=min(repeat_s, remaining))
         except queue.Empty:
             for i in alive:
                 resend(i)
             continue
-        if source == TOKEN and not payload[1]:
-            alive.discard(int(payload[0].rsplit("/", 1)[1]))
+        if source == TOKEN:
+            key, is_alive = payload
+            (alive.add if is_alive else alive.discard)(int(key.rsplit("/", 1)[1]))
 
 
 def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
     d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
-    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
-    return {
+    # observer 0 is a velocity in both laws (v0, v_T)
+    obs = recorder.estimate_errors(slice(tick, tick + 1))[0, :, 0, :]
+    status = {
         "tick": tick,
         "ticks": ticks,
         "t": float(recorder.t[tick]),
@@ -261,3 +279,6 @@ def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
         "max_heading_error_rad": float(np.abs(recorder.heading_errors[tick]).max()),
         "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
     }
+    if recorder.target is not None:
+        status["target_error_m"] = float(np.hypot(*recorder.references[tick, 1]))
+    return status
