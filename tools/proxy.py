@@ -30,6 +30,7 @@ import math
 import re
 import socket
 import threading
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 from agent.faults import (
@@ -48,6 +49,7 @@ PROXY_CHANNEL = "net"
 DIRECTIONS = ("up", "down")
 MAX_DATAGRAM = 65535
 HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edges, ms
+SAMPLES = 100_000  # delays kept for quantiles and the histogram: a long-running proxy stays small
 
 
 class ProxyError(ValueError):
@@ -138,8 +140,16 @@ class DirectionStats:
     dropped: dict = field(default_factory=dict)
     duplicated: int = 0
     retransmitted: int = 0  # TCP: chunks delayed by one RTO for a lost segment
-    planned: list = field(default_factory=list)  # s, per forwarded copy: what the plan said
-    late: list = field(default_factory=list)  # s, per forwarded copy: how much later than planned it left
+    delay_sum: float = 0.0  # s, over every forwarded copy: what the plan said
+    max_late: float = 0.0  # s: the latest a copy left after its planned time
+    # the newest copies' planned delays (s), for the quantiles and the histogram
+    planned: deque = field(default_factory=lambda: deque(maxlen=SAMPLES))
+
+    def forwarded(self, planned: float, late: float) -> None:
+        self.delivered += 1
+        self.delay_sum += planned
+        self.max_late = max(self.max_late, late)
+        self.planned.append(planned)
 
     def to_dict(self) -> dict:
         planned = sorted(self.planned)
@@ -157,12 +167,13 @@ class DirectionStats:
             "duplicated": self.duplicated,
             "retransmitted": self.retransmitted,
             "loss_rate": sum(self.dropped.values()) / self.packets if self.packets else 0.0,
-            "mean_delay_s": sum(planned) / len(planned) if planned else None,
+            "mean_delay_s": self.delay_sum / self.delivered if self.delivered else None,
             "p50_delay_s": q(0.5),
             "p99_delay_s": q(0.99),
             "max_delay_s": planned[-1] if planned else None,
             "delay_histogram": hist,
-            "max_late_s": max(self.late) if self.late else None,
+            "max_late_s": self.max_late,
+            "quantiles_of_last": len(planned),
         }
 
 
@@ -276,10 +287,7 @@ class LinkProxy:
         now = self.loop.time() - self.t0
         while queue and queue[0][0] <= now:
             due, _, data, planned, line = heapq.heappop(queue)
-            stats = self.stats[line.direction]
-            stats.delivered += 1
-            stats.planned.append(planned)
-            stats.late.append(now - due)
+            self.stats[line.direction].forwarded(planned, now - due)
             line.send(data)
         self._arm(key)
 
@@ -371,9 +379,7 @@ class LinkProxy:
                 wait = due - (self.loop.time() - self.t0)
                 if wait > 0:
                     await asyncio.sleep(wait)  # this is the emulated delay itself
-                stats.delivered += 1
-                stats.planned.append(planned)
-                stats.late.append(max(0.0, self.loop.time() - self.t0 - due))
+                stats.forwarded(planned, max(0.0, self.loop.time() - self.t0 - due))
                 writer.write(data)
                 await writer.drain()
 
