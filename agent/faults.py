@@ -614,11 +614,15 @@ class Faults:
         self.seed = plan.seed if plan.seed is not None else int(seed)
         self.epochs: list[tuple[int, FaultPlan]] = [(0, plan)]
         self._links: dict[tuple[str, int, int], LockstepLink] = {}
+        self._update_active()
 
     @property
     def active(self) -> bool:
         """True if any plan of the run impairs anything."""
-        return any(not p.empty for _, p in self.epochs)
+        return self._active
+
+    def _update_active(self) -> None:
+        self._active = any(not p.empty for _, p in self.epochs)
 
     def plan_at(self, tick: int) -> FaultPlan:
         if len(self.epochs) == 1:
@@ -638,6 +642,7 @@ class Faults:
         if judged >= tick:
             raise ValueError(f"messages up to tick {judged} are already judged; cannot change from tick {tick}")
         self.epochs.append((tick, plan or NO_FAULTS))
+        self._update_active()
 
     def link(self, channel: str, src: int, dst: int) -> LockstepLink:
         key = (channel, src, dst)

@@ -65,8 +65,11 @@ class AgentInbox:
         self.faults = faults
         self._sense = HoldLast(faults.link("sense", WORLD, cfg.agent_id))
         self._est = [HoldLast(faults.link("est", j, cfg.agent_id)) for j in cfg.neighbours]
+        self._zero_ages = np.zeros(len(cfg.neighbours), dtype=int)
 
     def at(self, tick: int) -> TickInputs:
+        if not self.faults.active:  # everything on time: the messages of this tick
+            return TickInputs(tick, (tick,) * len(self._est), self._zero_ages, None, False)
         seqs = tuple(h.at(tick) for h in self._est)
         ages = np.array([-1 if s is None else tick - s for s in seqs], dtype=int)
         max_age = self.faults.max_age_ticks(tick)
@@ -115,9 +118,12 @@ class CommandInbox:
     to apply (None before the first delivered one)."""
 
     def __init__(self, n: int, faults: Faults):
+        self.faults = faults
         self._cmd = [HoldLast(faults.link("cmd", i, WORLD)) for i in range(1, n + 1)]
 
     def at(self, tick: int) -> list[int | None]:
+        if not self.faults.active:
+            return [tick] * len(self._cmd)
         return [h.at(tick) for h in self._cmd]
 
 

@@ -19,6 +19,8 @@ from world.model import WorldModel
 from world.record import Recorder, prepare_run_folder, write_results
 from world.scenario import Scenario
 
+PRUNE_EVERY = 64  # ticks: forget what no process can use any more
+
 
 def run_reference(
     scenario: Scenario,
@@ -46,6 +48,7 @@ def run_reference(
     sensed: list[dict] = [{} for _ in configs]
     commands_in: list[dict] = [{} for _ in configs]
     last_command = [None] * scenario.n
+    oldest_sense = [0] * scenario.n
     states = None
     try:
         for tick in range(scenario.ticks):
@@ -72,12 +75,14 @@ def run_reference(
                 sent[i][tick + 1] = estimate
                 commands_in[i][tick] = command
                 commands.append(command)
-                sensed[i] = {t: v for t, v in sensed[i].items() if t >= use.sense}
+                oldest_sense[i] = use.sense
             applied_ticks = command_inbox.at(tick)
             inputs = world.inputs_of(applied_commands(commands, applied_ticks, commands_in))
-            for i, seq in enumerate(applied_ticks):
-                commands_in[i] = {t: c for t, c in commands_in[i].items() if seq is None or t >= seq}
-                sent[i] = {t: m for t, m in sent[i].items() if t >= oldest[i]}
+            if tick % PRUNE_EVERY == 0:
+                for i, seq in enumerate(applied_ticks):
+                    sensed[i] = {t: v for t, v in sensed[i].items() if t >= oldest_sense[i]}
+                    commands_in[i] = {t: c for t, c in commands_in[i].items() if seq is None or t >= seq}
+                    sent[i] = {t: m for t, m in sent[i].items() if t >= oldest[i]}
             recorder.record(tick, commands, inputs)
             world.advance(inputs)
             if progress is not None and tick % 100 == 0:
