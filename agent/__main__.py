@@ -1,4 +1,8 @@
-"""``python -m agent``: one agent process (what ``zflock run`` starts, once per agent)."""
+"""``python -m agent``: one agent process (what ``zflock run`` starts, once per agent).
+
+Either ``--config FILE`` (the launcher writes it) or ``--id I``: fetch the agent's own share
+of the run from the world over Zenoh, wait for the run, run it and exit when it ends.
+"""
 
 from __future__ import annotations
 
@@ -8,41 +12,99 @@ import sys
 
 import zenoh
 
+from agent.body import ROBOTS, DiffDriveBody, DiffDriveDriver, DiffDriveGeometry, SerialLine, SimBody
 from agent.config import AgentConfig
 from agent.lifecycle import die_with_parent, end_on_signals
 from agent.process import AgentError, run_agent
+from agent.realtime import run_realtime_agent
+from agent.remote import FetchError, fetch_plan
 from agent.transport import ZenohTransport, zenoh_config
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m agent", description=__doc__)
-    parser.add_argument("--config", required=True, help="agent config JSON (its own part of the scenario)")
+    who = parser.add_mutually_exclusive_group(required=True)
+    who.add_argument("--config", help="agent config JSON (its own part of the scenario)")
+    who.add_argument("--id", type=int, help="agent id: fetch its config from the world over Zenoh")
+    parser.add_argument("--run-id", default=None, help="with --id: the run to join (default: the only one served)")
+    parser.add_argument("--wait", type=float, default=120.0, help="with --id: seconds to wait for a world")
+    parser.add_argument("--clock", default="lockstep", choices=["lockstep", "realtime"], help="with --config")
+    parser.add_argument("--watchdog-s", type=float, default=None, help="measurement/command age bound (0.1 s)")
+    parser.add_argument("--body", default="sim", choices=["sim", "diffdrive"], help="where (v, w) go (realtime)")
+    parser.add_argument("--serial", default=None, help="diffdrive: serial device of the motor board")
+    parser.add_argument("--baud", type=int, default=115200)
+    parser.add_argument("--robot", default="gritsbot", choices=sorted(ROBOTS), help="diffdrive: geometry preset")
+    parser.add_argument("--wheel-radius", type=float, default=None, help="diffdrive: m (overrides the preset)")
+    parser.add_argument("--axle-length", type=float, default=None, help="diffdrive: m (overrides the preset)")
+    parser.add_argument("--max-wheel", type=float, default=None, help="diffdrive: rad/s (overrides the preset)")
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
     parser.add_argument("--mode", default="peer", choices=["peer", "client"])
     parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _body(args):
+    if args.body == "sim":
+        return SimBody()
+    if args.serial is None:
+        raise ValueError("--body diffdrive needs --serial DEVICE")
+    preset = ROBOTS[args.robot]
+    geometry = DiffDriveGeometry(
+        wheel_radius_m=args.wheel_radius or preset.wheel_radius_m,
+        axle_length_m=args.axle_length or preset.axle_length_m,
+        max_wheel_rad_s=args.max_wheel or preset.max_wheel_rad_s,
+    )
+    return DiffDriveBody(DiffDriveDriver(SerialLine(args.serial, args.baud), geometry), args.watchdog_s or 0.1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
-    try:
-        cfg = AgentConfig.load(args.config)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        print(f"agent: {args.config}: cannot load config: {exc}", file=sys.stderr)
-        return 2
+    name = f"agent {args.id}" if args.id is not None else "agent"
+    cfg, clock, watchdog_s = None, args.clock, args.watchdog_s
+    if args.config is not None:
+        try:
+            cfg = AgentConfig.load(args.config)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"agent: {args.config}: cannot load config: {exc}", file=sys.stderr)
+            return 2
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    body = None
     try:
-        with zenoh.open(conf) as session, ZenohTransport(session) as transport:
-            report = run_agent(cfg, transport)
-    except AgentError as exc:
+        with zenoh.open(conf) as session:
+            if cfg is None:
+                plan = fetch_plan(session, args.id, args.run_id, args.wait)
+                cfg, clock = plan["agent"], plan["clock"]
+                watchdog_s = watchdog_s or plan["watchdog_s"]
+            name = f"agent {cfg.agent_id}"
+            with ZenohTransport(session) as transport:
+                if clock == "lockstep":
+                    if args.body != "sim":
+                        raise ValueError("a robot body runs only under the realtime clock")
+                    report = run_agent(cfg, transport)
+                    summary = {"ticks": report.ticks}
+                else:
+                    body = _body(args)
+                    report = run_realtime_agent(cfg, transport, body, watchdog_s=watchdog_s or 0.1)
+                    summary = {"steps": report.steps, "realtime": report.totals}
+    except (AgentError, FetchError) as exc:
         print(str(exc), file=sys.stderr)
         return 1
+    except (OSError, ValueError) as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
     except zenoh.ZError as exc:
-        print(f"agent {cfg.agent_id}: zenoh: {exc}", file=sys.stderr)
+        print(f"{name}: zenoh: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if body is not None:
+            body.close()
     summary = {
         "agent": cfg.agent_id,
-        "ticks": report.ticks,
+        **summary,
         "stop": report.stop_reason,
         "keys_received": sorted(report.keys_received),
         "rejected": dict(report.rejected),

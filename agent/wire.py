@@ -19,6 +19,8 @@ WIRE_VERSION = 1
 WORLD_ID = 0
 ROOT = "zflock"
 MAX_PAYLOAD = 1 << 16  # bytes; the largest real message (sensing of 50 neighbours) is ~3 kB
+POSE_FEED_KEY = f"{ROOT}/tracker/poses"  # default key of the pose feed; outside every run
+POSE_FEED_RUN = "tracker"  # the run-id slot of a pose frame (a feed outlives runs)
 
 
 class Kind(IntEnum):
@@ -30,6 +32,10 @@ class Kind(IntEnum):
     COMMAND = 5  # agent -> world: (v, w) of one tick plus what the recorder logs
     STOP = 6  # world -> agent: the run is over (body: reason)
     STATUS = 7  # world -> anyone listening: progress
+    CONFIG = 8  # world -> agent, as the reply to its config query: its share of the run
+    TIMING = 9  # agent -> world on its command key, realtime: one control step's timing
+    REPORT = 10  # agent -> world on its command key, after STOP: the agent's own totals
+    POSES = 11  # pose feed (motion capture bridge) -> world in tracker mode
 
 
 class WireError(ValueError):
@@ -73,6 +79,20 @@ class Keys:
 
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    def config(self, agent: int) -> str:
+        return f"{self.prefix}/config/{agent}"
+
+    @staticmethod
+    def config_of_any_run(agent: int) -> str:
+        """What an agent that knows only its id queries: its config key in every run."""
+        return f"{ROOT}/*/config/{agent}"
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        """The run id part of a key of any run (``''`` when it is not a run key)."""
+        parts = key.split("/")
+        return parts[1] if len(parts) > 2 and parts[0] == ROOT else ""
 
     @staticmethod
     def channel_of(key: str) -> str:
@@ -155,6 +175,73 @@ class Command:
     estimates: np.ndarray
 
 
+@dataclass(frozen=True)
+class Timing:
+    """One realtime control step of agent ``sender``, for the world's record.
+
+    Attributes
+    ----------
+    step : int
+        The agent's own loop count (0, 1, ...).
+    period_s : float
+        Wall time since the previous step started, s (0 for the first).
+    late_s : float
+        How far after its deadline this step started, s.
+    compute_s : float
+        Wall time of the control computation of this step, s.
+    sensing_tick : int
+        World tick of the measurement used (-1: the step halted, no measurement fresh).
+    neighbour_age_ticks : (m,) ints
+        Per neighbour (agent's order): world ticks between the measurement the neighbour's
+        message was computed from and the one this step used (negative: the neighbour's
+        is the newer one).
+    """
+
+    sender: int
+    step: int
+    period_s: float
+    late_s: float
+    compute_s: float
+    sensing_tick: int
+    neighbour_age_ticks: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """One frame of the pose feed: what a motion-capture or camera bridge publishes.
+
+    Attributes
+    ----------
+    seq : int
+        Frame counter of the feed, increasing.
+    t : float
+        Feed time stamp, s (the feed's own clock; receivers use arrival time for ages).
+    ids : (N,) ints
+        Robot (agent) ids of the rows of ``poses``; a frame may hold any subset.
+    poses : (N, 3)
+        [x m, y m, theta rad] in the tracker's world frame.
+    """
+
+    seq: int
+    t: float
+    ids: tuple[int, ...]
+    poses: np.ndarray
+
+
+def encode_pose_frame(frame: PoseFrame) -> bytes:
+    """A pose frame as ``[version, "tracker", POSES, 0, seq, [t, ids, flat poses]]``."""
+    body = [float(frame.t), [int(i) for i in frame.ids], _floats(frame.poses)]
+    return msgpack.packb([WIRE_VERSION, POSE_FEED_RUN, int(Kind.POSES), WORLD_ID, int(frame.seq), body])
+
+
+def decode_pose_frame(payload: bytes) -> PoseFrame:
+    """The inverse of :func:`encode_pose_frame`; raises WireError for anything invalid."""
+    kind, _, seq, frame = Codec(POSE_FEED_RUN, 0).decode(payload)
+    if kind is not Kind.POSES:
+        raise WireError("kind")
+    return frame
+
+
 def _floats(values: np.ndarray) -> list[float]:
     return np.asarray(values, dtype=float).ravel().tolist()
 
@@ -186,6 +273,17 @@ class Codec:
     def status(self, tick: int, body: dict) -> bytes:
         return self._pack(Kind.STATUS, WORLD_ID, tick, [body])
 
+    def config(self, agent: int, plan: dict) -> bytes:
+        """Agent ``agent``'s plan (``{"agent": AgentConfig dict, "clock": ..., ...}``)."""
+        return self._pack(Kind.CONFIG, WORLD_ID, agent, [plan])
+
+    def timing(self, t: Timing) -> bytes:
+        body = [t.period_s, t.late_s, t.compute_s, t.sensing_tick, [int(a) for a in t.neighbour_age_ticks]]
+        return self._pack(Kind.TIMING, t.sender, t.step, body)
+
+    def report(self, sender: int, body: dict) -> bytes:
+        return self._pack(Kind.REPORT, sender, -1, [body])
+
     def sense(self, s: Sensing) -> bytes:
         body = [
             s.t,
@@ -209,7 +307,8 @@ class Codec:
         """Return ``(kind, sender, tick, message)``; raise WireError for anything invalid.
 
         ``message`` is a Sensing, Estimate or Command for those kinds, the pid for READY,
-        the reason for STOP, the dict for STATUS, and None for HELLO and PROBE.
+        the reason for STOP, the dict for STATUS, CONFIG and REPORT, a Timing or a PoseFrame,
+        and None for HELLO and PROBE.
         """
         if len(payload) > MAX_PAYLOAD:
             raise WireError("oversized")
@@ -247,11 +346,21 @@ class Codec:
         if kind is Kind.STOP:
             (reason,) = body
             return str(reason)
-        if kind is Kind.STATUS:
+        if kind in (Kind.STATUS, Kind.CONFIG, Kind.REPORT):
             (info,) = body
             if not isinstance(info, dict):
-                raise WireError("status body")
+                raise WireError(f"{kind.name.lower()} body")
             return info
+        if kind is Kind.TIMING:
+            period, late, compute, sensing_tick, ages = body
+            if type(sensing_tick) is not int or not isinstance(ages, list) or any(type(a) is not int for a in ages):
+                raise WireError("timing body")
+            return Timing(sender, tick, _finite(period), _finite(late), _finite(compute), sensing_tick, tuple(ages))
+        if kind is Kind.POSES:
+            t, ids, flat = body
+            if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
+                raise WireError("poses body")
+            return PoseFrame(tick, _finite(t), tuple(ids), _vector(flat, 3 * len(ids)).reshape(-1, 3))
         if kind is Kind.SENSE:
             t, rel_pos, rel_head, compass, refs, ref_rate = body
             rel_head = _vector(rel_head, None)

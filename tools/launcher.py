@@ -25,6 +25,7 @@ import zenoh
 
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
+from world.realtime import realtime_agent_config
 from world.scenario import Scenario
 
 POLL_S = 0.05
@@ -74,12 +75,16 @@ def launch_run(
     run_id: str | None = None,
     on_status: Callable[[dict], None] | None = None,
     python: str = sys.executable,
+    tracker: bool = False,
 ) -> RunResult:
     """Run ``scenario`` distributed on loopback; returns when every process has ended.
 
     ``scenario_source`` is what the world process loads (a built-in name or a path); the
-    world applies ``scenario.seed`` to it.
+    world applies ``scenario.seed`` and ``scenario.clock`` to it. ``tracker`` runs the world
+    in tracker mode, fed by the pose-feed simulator (realtime clock).
     """
+    if tracker:
+        scenario = scenario.with_clock("realtime")
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     (out / "agents").mkdir(exist_ok=True)
@@ -108,17 +113,23 @@ def launch_run(
         world = spawn(
             "world",
             ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
-             "--run-id", run_id, "--listen", world_ep],
+             "--run-id", run_id, "--listen", world_ep, "--clock", scenario.clock] + (["--tracker"] if tracker else []),
         )
+        servers = []
+        if tracker:
+            servers.append(spawn("pose feed", ["-m", "world.tracker", "--scenario", scenario_source, "--seed",
+                                               str(scenario.seed), "--run-id", run_id, "--connect", world_ep]))
+        realtime = scenario.clock == "realtime"
+        clock_args = ["--clock", "realtime", "--watchdog-s", str(scenario.realtime.watchdog_s)] if realtime else []
         for i in range(1, scenario.n + 1):
             cfg_path = out / "agents" / f"agent_{i}.json"
-            scenario.agent_config(i, run_id).save(cfg_path)
+            (realtime_agent_config(scenario, i, run_id) if realtime else scenario.agent_config(i, run_id)).save(cfg_path)
             spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), "--connect", world_ep,
-                                 "--listen", "tcp/127.0.0.1:0"])
+                                 "--listen", "tcp/127.0.0.1:0", *clock_args])
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, 1)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
-            failure = _supervise(children, world, statuses, codec, on_status)
+            failure = _supervise(children, world, statuses, codec, on_status, servers)
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C): every process of the run was ended"
     finally:
@@ -127,10 +138,12 @@ def launch_run(
     return _finish(out, scenario, children, failure, wall)
 
 
-def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str:
+def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=()) -> str:
     """Wait for the world to finish and the agents to exit; '' or what went wrong.
 
-    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure."""
+    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure. ``servers``
+    (a router, a pose feed) serve the run until they are ended: any exit of theirs before
+    the run's end is a failure, and the run is over without them."""
     world_done_at = None
     while True:
         try:
@@ -142,15 +155,15 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status) -> str
             pass
         for child in children:
             rc = child.popen.poll()
-            if rc is not None and rc != 0:
+            if rc is not None and (rc != 0 or child in servers):
                 detail = child.last_error_line()
                 return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
         if world.popen.poll() == 0:
             world_done_at = world_done_at or time.monotonic()
-            if all(c.popen.poll() is not None for c in children):
+            if all(c.popen.poll() is not None for c in children if c not in servers):
                 return ""
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
-                late = [c.role for c in children if c.popen.poll() is None]
+                late = [c.role for c in children if c.popen.poll() is None and c not in servers]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
 
 

@@ -9,9 +9,11 @@ from pathlib import Path
 import zenoh
 
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import ZenohTransport, zenoh_config
-from world.process import WorldError, run_world
-from world.scenario import ScenarioError, load_scenario
+from agent.transport import zenoh_config
+from agent.wire import POSE_FEED_KEY
+from world.process import WorldError
+from world.scenario import CLOCKS, ScenarioError, load_scenario
+from world.serve import serve_world
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +26,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
     parser.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
     parser.add_argument("--zenoh-config", default=None)
+    parser.add_argument("--clock", default=None, choices=CLOCKS, help="override the scenario's clock")
+    parser.add_argument(
+        "--tracker", nargs="?", const=POSE_FEED_KEY, default=None, metavar="KEY",
+        help=f"tracker mode (realtime): poses from this pose-feed key (default {POSE_FEED_KEY})",
+    )
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     args = parser.parse_args(argv)
     end_on_signals()
@@ -35,10 +42,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
+    if args.tracker is not None:
+        args.clock = "realtime"
+    if args.clock is not None:
+        scenario = scenario.with_clock(args.clock)
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
     try:
-        with zenoh.open(conf) as session, ZenohTransport(session) as transport:
-            run_world(scenario, transport, args.run_id, Path(args.out))
+        with zenoh.open(conf) as session:
+            serve_world(scenario, session, args.run_id, Path(args.out), tracker_key=args.tracker)
     except WorldError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1

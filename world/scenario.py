@@ -21,8 +21,24 @@ from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
 from world.sensing import NoiseModel
 from world.signals import VELOCITY_PROFILES
 
-CLOCKS = ("lockstep",)
+CLOCKS = ("lockstep", "realtime")
 LAWS = ("flocking",)
+
+
+@dataclass(frozen=True)
+class RealtimeRates:
+    """The rates of the ``realtime`` clock (ignored by ``lockstep``).
+
+    Attributes
+    ----------
+    control_hz : each agent's own control loop, Hz (30 Hz as on the Robotarium).
+    world_hz : the world's integration and sensing rate, Hz.
+    watchdog_s : a robot stops when its newest command or measurement is older, s.
+    """
+
+    control_hz: float = 30.0
+    world_hz: float = 100.0
+    watchdog_s: float = 0.1
 
 
 class ScenarioError(ValueError):
@@ -69,6 +85,7 @@ class Scenario:
     noise: NoiseModel
     rigidity_rank: int
     warnings: tuple[str, ...] = field(default=())
+    realtime: RealtimeRates = field(default=RealtimeRates())
 
     @property
     def n(self) -> int:
@@ -104,6 +121,11 @@ class Scenario:
 
     def with_seed(self, seed: int) -> "Scenario":
         return _replace(self, seed=int(seed))
+
+    def with_clock(self, clock: str) -> "Scenario":
+        if clock not in CLOCKS:
+            raise ScenarioError(f"{self.source}: clock: {clock!r} is not one of {', '.join(CLOCKS)}")
+        return _replace(self, clock=clock)
 
     def resolved_initial_poses(self) -> np.ndarray:
         """Initial poses (n, 3): the explicit ones, or drawn from the box with the seed."""
@@ -379,6 +401,14 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         heading_std=noise_t.number("heading_std", 0.0, nonnegative=True),
     )
     noise_t.reject_unknown()
+
+    rt = top.table("realtime", required=False)
+    realtime = RealtimeRates(
+        control_hz=rt.number("control_hz", RealtimeRates.control_hz, positive=True),
+        world_hz=rt.number("world_hz", RealtimeRates.world_hz, positive=True),
+        watchdog_s=rt.number("watchdog_s", RealtimeRates.watchdog_s, positive=True),
+    )
+    rt.reject_unknown()
     top.reject_unknown()
 
     return Scenario(
@@ -407,6 +437,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         noise=noise,
         rigidity_rank=rank,
         warnings=tuple(warnings),
+        realtime=realtime,
     )
 
 
@@ -533,6 +564,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         data["limits"] = limits
     if s.noise.active:
         data["noise"] = {f.name: getattr(s.noise, f.name) for f in fields(s.noise)}
+    if s.clock == "realtime" or s.realtime != RealtimeRates():
+        data["realtime"] = {f.name: getattr(s.realtime, f.name) for f in fields(s.realtime)}
     return data
 
 

@@ -1,0 +1,267 @@
+"""The agent's own fixed-rate control loop (the ``realtime`` clock).
+
+Nobody waits for anybody: every period (``cfg.dt``, 1/30 s by default) the loop takes the
+newest measurement its body holds and the newest estimate of each neighbour, as they are,
+runs the same pure :func:`agent.step.agent_step` as lockstep, publishes its estimate and
+hands the command to the body. When the newest measurement is older than the watchdog bound
+the loop does not step and halts the body instead; it resumes on fresh data.
+
+Readiness is proven exactly as in lockstep (HELLO on the estimate key until the run starts,
+READY once the world's PROBE and every neighbour have been heard); the run starts with the
+first measurement. Each step's timing goes to the world (TIMING on the command key: period,
+lateness, compute time, the world tick of the measurement used and the age of every
+neighbour message used); after STOP the agent sends its totals (REPORT: CPU time per step,
+peak RSS, missed deadlines, halts).
+
+Ages are counted in world ticks, the one clock every host shares in a run: the age of
+neighbour j's message is the tick of the measurement this step used minus the tick of the
+measurement j's message was computed from (messages for tick k+1 are computed from
+measurement k).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import resource
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.body import Body
+from agent.config import AgentConfig
+from agent.process import AgentError
+from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.transport import Transport
+from agent.wire import Codec, Estimate, Keys, Kind, Timing, WireError
+
+
+@dataclass
+class RealtimeReport:
+    """What one realtime agent did; ``totals`` is also sent to the world as REPORT."""
+
+    agent_id: int
+    steps: int = 0
+    stop_reason: str = ""
+    keys_received: set[str] = field(default_factory=set)
+    rejected: Counter = field(default_factory=Counter)
+    totals: dict = field(default_factory=dict)
+
+
+class _Mailbox:
+    """What arrived, newest first: filled by Zenoh callbacks, read by the loop under a lock."""
+
+    def __init__(self, cfg: AgentConfig, codec: Codec, keys: Keys, body: Body, report: RealtimeReport):
+        self.cfg, self.codec, self.body, self.report = cfg, codec, body, report
+        self.sense_key = keys.sense(cfg.agent_id)
+        self.changed = threading.Condition()
+        self.probed = False
+        self.started = False
+        self.heard: set[int] = set()
+        self.estimates: dict[int, Estimate] = {}
+        self.world_alive = False
+        self.failure = ""
+
+    def on_sense(self, key: str, payload: bytes) -> None:
+        msg = self._decode(key, payload, 0)
+        if msg is None:
+            return
+        kind, tick, body = msg
+        with self.changed:
+            # Only what the waiting loop acts on wakes it: not every measurement of the run.
+            if kind is Kind.SENSE:
+                self.body.sensed(body, time.monotonic())
+                if not self.started:
+                    self.started = True
+                    self.changed.notify_all()
+            elif kind is Kind.PROBE:
+                self.probed = True
+                self.changed.notify_all()
+            elif kind is Kind.STOP:
+                self.report.stop_reason = body
+                self.changed.notify_all()
+
+    def on_estimate(self, j: int):
+        def deliver(key: str, payload: bytes) -> None:
+            msg = self._decode(key, payload, j)
+            if msg is None:
+                return
+            kind, tick, body = msg
+            with self.changed:
+                if kind is Kind.ESTIMATE and (j not in self.estimates or tick >= self.estimates[j].tick):
+                    self.estimates[j] = body
+                if kind in (Kind.HELLO, Kind.ESTIMATE) and j not in self.heard:
+                    self.heard.add(j)
+                    self.changed.notify_all()
+
+        return deliver
+
+    def on_world_token(self, key: str, alive: bool) -> None:
+        with self.changed:
+            if alive:
+                self.world_alive = True
+            elif self.world_alive:
+                self.failure = f"agent {self.cfg.agent_id}: the world process disappeared (liveliness token dropped)"
+            self.changed.notify_all()
+
+    def _decode(self, key: str, payload: bytes, expected_sender: int):
+        with self.changed:
+            self.report.keys_received.add(key)
+        try:
+            kind, sender, tick, body = self.codec.decode(payload)
+        except WireError as exc:
+            with self.changed:
+                self.report.rejected[exc.reason] += 1
+            return None
+        if sender != expected_sender:
+            with self.changed:
+                self.report.rejected["sender"] += 1
+            return None
+        return kind, tick, body
+
+
+def run_realtime_agent(
+    cfg: AgentConfig,
+    transport: Transport,
+    body: Body,
+    *,
+    watchdog_s: float = 0.1,
+    retry_s: float = 0.02,
+    ready_timeout_s: float = 60.0,
+) -> RealtimeReport:
+    """Run one agent at its own rate 1/cfg.dt until the world says STOP.
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+        ``cfg.dt`` is the control period, s.
+    body : Body
+        Where measurements come from and commands go (attached here to the command key).
+    watchdog_s : float
+        The loop halts the body instead of stepping when its newest measurement is older, s.
+
+    Raises AgentError when the run cannot start or the world disappears.
+    """
+    keys = Keys(cfg.run_id)
+    codec = Codec(cfg.run_id, cfg.n_estimates)
+    me, neighbours = cfg.agent_id, cfg.neighbours
+    report = RealtimeReport(me)
+    box = _Mailbox(cfg, codec, keys, body, report)
+    transport.subscribe(keys.sense(me), box.on_sense)
+    for j in neighbours:
+        transport.subscribe(keys.estimate(j), box.on_estimate(j))
+    transport.watch_tokens(keys.alive_world(), box.on_world_token)
+    send_estimate = transport.publisher(keys.estimate(me))
+    send_command = transport.publisher(keys.command(me))
+    body.attach(lambda command: send_command(codec.command(command)))
+    transport.declare_token(keys.alive_agent(me))
+
+    # --- readiness: as lockstep, but the run starts with the first measurement ------------
+    hello, ready = codec.hello(me), codec.ready(me, os.getpid())
+    deadline = time.monotonic() + ready_timeout_s
+    with box.changed:
+        while not box.started:
+            if report.stop_reason:
+                return report
+            if box.failure:
+                raise AgentError(box.failure)
+            now = time.monotonic()
+            if now >= deadline:
+                missing = sorted(set(neighbours) - box.heard)
+                raise AgentError(
+                    f"agent {me}: not ready after {ready_timeout_s:g} s "
+                    f"(world heard: {box.probed}, neighbours not heard: {missing})"
+                )
+            send_estimate(hello)
+            if box.probed and box.heard.issuperset(neighbours):
+                send_command(ready)
+            box.changed.wait(retry_s)
+
+    first, _ = body.newest()
+    state = initial_state(cfg, first)
+    # The initial estimate counts as computed from the first measurement (tick + 1 convention).
+    send_estimate(codec.estimate(outgoing_estimate(cfg, state, first.tick + 1)))
+
+    # --- the loop ---------------------------------------------------------------------
+    period = cfg.dt
+    missed = halts = 0
+    compute_total = 0.0
+    cpu_start = time.process_time()
+    next_deadline = time.monotonic()
+    previous_start = None
+    step = 0
+    while True:
+        with box.changed:
+            while not (report.stop_reason or box.failure):
+                remaining = next_deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                box.changed.wait(remaining)
+            if box.failure:
+                body.halt()
+                raise AgentError(box.failure)
+            if report.stop_reason:
+                break
+            received = [box.estimates.get(j) for j in neighbours]
+        start = time.monotonic()
+        late = start - next_deadline
+        sensing, arrival = body.newest()
+        compute = 0.0
+        if start - arrival > watchdog_s or any(e is None for e in received):
+            # A stale measurement halts the robot; so does a neighbour not heard yet (only
+            # possible in the first periods): there is nothing sound to compute from.
+            body.halt()
+            halts += 1
+            sensing_tick, ages = -1, ()
+        else:
+            t0 = time.perf_counter()
+            result = agent_step(
+                cfg,
+                state,
+                sensing,
+                np.stack([e.estimates for e in received]),
+                np.stack([e.velocity for e in received]),
+            )
+            compute = time.perf_counter() - t0
+            compute_total += compute
+            send_estimate(codec.estimate(result.estimate))
+            body.drive(result.command)
+            state = result.state
+            sensing_tick = sensing.tick
+            ages = tuple(sensing.tick - (e.tick - 1) for e in received)
+        send_command(
+            codec.timing(
+                Timing(me, step, 0.0 if previous_start is None else start - previous_start, late, compute, sensing_tick, ages)
+            )
+        )
+        previous_start = start
+        step += 1
+        next_deadline += period
+        behind = time.monotonic() - next_deadline
+        if behind > 0:
+            # Overran: skip the slots already gone instead of bursting to catch up, as a
+            # robot's loop does; each skipped slot is a missed deadline.
+            skipped = math.floor(behind / period) + 1
+            missed += skipped
+            next_deadline += skipped * period
+
+    cpu = time.process_time() - cpu_start
+    body.halt()
+    report.steps = step
+    stepped = step - halts
+    report.totals = {
+        "steps": step,
+        "halts": halts,
+        "missed_deadlines": missed,
+        "rate_hz": 1.0 / period,
+        "cpu_s": cpu,
+        "cpu_per_step_us": 1e6 * cpu / max(step, 1),
+        "compute_per_step_us": 1e6 * compute_total / max(stepped, 1),
+        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "rejected": dict(report.rejected),
+    }
+    send_command(codec.report(me, report.totals))
+    return report

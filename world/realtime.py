@@ -1,0 +1,390 @@
+"""The world of the ``realtime`` clock: fixed wall-clock integration, nobody waits.
+
+Every 1/world_hz seconds (100 Hz by default, on absolute deadlines) the world publishes each
+agent's measurement of the current poses, records, and integrates every unicycle exactly over
+the period with that robot's newest command held. A command older than the watchdog bound
+(0.1 s by default) is not applied: the simulated robot stops by itself, as a GRITSbot's
+firmware does. When the world falls behind it integrates the missed periods back to back
+(the robots kept moving meanwhile) and publishes only the newest measurement.
+
+In tracker mode (:class:`world.tracker.PoseTracker`) the poses come from a pose feed instead
+of integration; the measurements are the same function of the poses. A robot whose tracked
+pose is older than the watchdog bound gets no measurement, so its agent halts it.
+
+Readiness is proven as in lockstep (PROBE until every agent is READY). Agents send one
+TIMING per control step and a REPORT after STOP; metrics.json gets a ``realtime`` section and
+the run folder a ``realtime.npz`` with every step's timing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from agent.transport import Transport
+from agent.wire import Codec, Command, Keys, Kind, Timing, WireError
+from world.kinematics import clamp_inputs
+from world.model import WorldModel
+from world.process import WorldError
+from world.record import Recorder, edge_distance_errors, prepare_run_folder, write_results
+from world.scenario import Scenario
+
+
+class CommandHold:
+    """Each robot's newest command, held until a newer one arrives or it grows too old.
+
+    Thread-safe: ``update`` runs on Zenoh's threads, ``snapshot`` on the world's loop.
+
+    Parameters
+    ----------
+    placeholders : list of Command
+        What is recorded for a robot that has not been commanded yet (v = w = 0).
+    watchdog_s : float
+        A command older than this (wall clock, s) is not applied.
+    """
+
+    def __init__(self, placeholders: list[Command], watchdog_s: float):
+        self._lock = threading.Lock()
+        self.commands = list(placeholders)
+        self.arrivals = np.full(len(placeholders), -math.inf)
+        self.watchdog_s = watchdog_s
+        self.stops = np.zeros(len(placeholders), dtype=int)
+        self._applied = np.zeros(len(placeholders), dtype=bool)
+
+    def update(self, index: int, command: Command, arrival: float) -> None:
+        """Hold ``command`` for robot ``index`` (0-based) unless a newer tick is held."""
+        with self._lock:
+            if command.tick >= self.commands[index].tick:
+                self.commands[index] = command
+                self.arrivals[index] = arrival
+
+    def snapshot(self, now: float) -> tuple[list[Command], np.ndarray, np.ndarray]:
+        """(held commands, inputs (N, 2) [v m/s, w rad/s] zero where stale, fresh mask (N,))."""
+        with self._lock:
+            commands = list(self.commands)
+            fresh = now - self.arrivals <= self.watchdog_s
+            self.stops += self._applied & ~fresh
+            self._applied = fresh
+        inputs = np.array([[c.v, c.w] for c in commands]) * fresh[:, None]
+        return commands, inputs, fresh
+
+
+def placeholder_commands(scenario: Scenario) -> list[Command]:
+    """Uncommanded robots: v = w = 0, theta~ unknown (NaN), the initial estimates."""
+    return [
+        Command(
+            sender=i + 1,
+            tick=-1,
+            v=0.0,
+            w=0.0,
+            theta_tilde=math.nan,
+            u=np.zeros(2),
+            estimates=np.array(scenario.initial_estimates[i], dtype=float),
+        )
+        for i in range(scenario.n)
+    ]
+
+
+def realtime_agent_config(scenario: Scenario, agent_id: int, run_id: str):
+    """Agent ``agent_id``'s own config for the realtime clock: its control period is dt."""
+    return dataclasses.replace(scenario.agent_config(agent_id, run_id), dt=1.0 / scenario.realtime.control_hz)
+
+
+class _Inbox:
+    """What agents sent the world, filled by Zenoh callbacks."""
+
+    def __init__(self, n: int, codec: Codec, hold: CommandHold):
+        self.codec, self.hold = codec, hold
+        self.changed = threading.Condition()
+        self.ready: dict[int, int] = {}
+        self.timings: dict[int, list[Timing]] = {i: [] for i in range(1, n + 1)}
+        self.reports: dict[int, dict] = {}
+        self.rejected: Counter = Counter()
+        self.alive: set[int] = set()
+        self.failure = ""
+
+    def on_command(self, agent: int):
+        def deliver(key: str, payload: bytes) -> None:
+            now = time.monotonic()
+            try:
+                kind, sender, tick, body = self.codec.decode(payload)
+            except WireError as exc:
+                with self.changed:
+                    self.rejected[exc.reason] += 1
+                return
+            if sender != agent:
+                with self.changed:
+                    self.rejected["sender"] += 1
+                return
+            if kind is Kind.COMMAND:
+                self.hold.update(agent - 1, body, now)
+                return
+            with self.changed:
+                if kind is Kind.TIMING:
+                    self.timings[agent].append(body)
+                elif kind is Kind.READY:
+                    self.ready[agent] = body
+                    self.changed.notify_all()
+                elif kind is Kind.REPORT:
+                    self.reports[agent] = body
+                    self.changed.notify_all()
+
+        return deliver
+
+    def on_token(self, key: str, alive: bool) -> None:
+        agent = int(key.rsplit("/", 1)[1])
+        with self.changed:
+            if alive:
+                self.alive.add(agent)
+            elif agent in self.alive and not self.failure:
+                self.failure = f"agent {agent} disappeared (liveliness token dropped)"
+                self.changed.notify_all()
+
+
+def run_realtime_world(
+    scenario: Scenario,
+    transport: Transport,
+    run_id: str,
+    out: Path | None,
+    *,
+    tracker=None,
+    retry_s: float = 0.02,
+    ready_timeout_s: float = 60.0,
+    report_timeout_s: float = 3.0,
+    status_every_s: float = 0.25,
+) -> dict:
+    """Run the realtime world of ``scenario`` for ``scenario.duration`` wall seconds.
+
+    Parameters
+    ----------
+    tracker : world.tracker.PoseTracker or None
+        Take the poses from this pose feed instead of integrating them (tracker mode).
+
+    Returns the metrics (also written to ``out``); raises WorldError on failure.
+    """
+    rates = scenario.realtime
+    keys = Keys(run_id)
+    codec = Codec(run_id, 1)
+    n = scenario.n
+    agent_ids = range(1, n + 1)
+    if tracker is not None:
+        scenario = scenario.with_poses(tracker.wait_for_all(ready_timeout_s))
+    if out is not None:
+        scenario = prepare_run_folder(out, scenario, run_id, "tracker" if tracker is not None else "realtime")
+    # The world's tick is its own period; agents keep theirs (1/control_hz).
+    world_scenario = dataclasses.replace(scenario, dt=1.0 / rates.world_hz)
+    dt = world_scenario.dt
+    world = WorldModel(world_scenario)
+    recorder = Recorder(world, out)
+    hold = CommandHold(placeholder_commands(scenario), rates.watchdog_s)
+    box = _Inbox(n, codec, hold)
+    for i in agent_ids:
+        transport.subscribe(keys.command(i), box.on_command(i))
+    transport.watch_tokens(keys.alive_agents(), box.on_token)
+    send_sense = {i: transport.publisher(keys.sense(i)) for i in agent_ids}
+    send_status = transport.publisher(keys.status())
+    transport.declare_token(keys.alive_world())
+
+    ticks = world_scenario.ticks
+    world_period = np.zeros(ticks)
+    world_late = np.zeros(ticks)
+    command_age = np.full((ticks, n), -1, dtype=int)
+    tracked_fresh = np.ones((ticks, n), dtype=bool)
+    start = time.perf_counter()
+    failure = None
+    tick = -1
+    try:
+        probe = codec.probe()
+        deadline = time.monotonic() + ready_timeout_s
+        with box.changed:
+            while len(box.ready) < n:
+                if box.failure:
+                    raise WorldError(box.failure)
+                if time.monotonic() >= deadline:
+                    missing = [i for i in agent_ids if i not in box.ready]
+                    raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {missing} never reported READY")
+                for i in agent_ids:
+                    if i not in box.ready:
+                        send_sense[i](probe)
+                box.changed.wait(retry_s)
+        ready_s = time.perf_counter() - start
+
+        loop_start = time.monotonic()
+        last_status = previous = loop_start
+        for tick in range(ticks):
+            due = loop_start + tick * dt
+            with box.changed:
+                while not box.failure and time.monotonic() < due:
+                    box.changed.wait(due - time.monotonic())
+                if box.failure:
+                    raise WorldError(box.failure)
+            now = time.monotonic()
+            world_period[tick], world_late[tick] = now - previous, now - due
+            previous = now
+            if tracker is not None:
+                world.poses, fresh_pose = tracker.poses(now, rates.watchdog_s)
+                tracked_fresh[tick] = fresh_pose
+            else:
+                fresh_pose = np.ones(n, dtype=bool)
+            # Behind by more than a period: this measurement is superseded at once, skip it.
+            if now < due + dt:
+                for i, sensing in zip(agent_ids, world.sense_all(tick)):
+                    if fresh_pose[i - 1]:
+                        send_sense[i](codec.sense(sensing))
+            commands, raw, fresh = hold.snapshot(now)
+            inputs = clamp_inputs(raw, world_scenario.v_max, world_scenario.w_max)
+            command_age[tick] = [tick - c.tick if c.tick >= 0 else -1 for c in commands]
+            recorder.record(tick, commands, inputs)
+            if tracker is None:
+                world.advance(inputs)
+            if now - last_status >= status_every_s:
+                send_status(codec.status(tick, _status(recorder, tick, ticks, (tick + 1) / (now - loop_start + dt))))
+                last_status = now
+        loop_s = time.monotonic() - loop_start
+    except WorldError as exc:
+        failure = str(exc)
+    finally:
+        reason = failure or "end of run"
+        for i in agent_ids:
+            send_sense[i](codec.stop(tick, reason))
+        recorder.close()
+
+    if failure is not None:
+        if recorder.count > 0:
+            write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
+        raise WorldError(failure)
+
+    deadline = time.monotonic() + report_timeout_s
+    with box.changed:
+        while len(box.reports) < n and time.monotonic() < deadline:
+            box.changed.wait(deadline - time.monotonic())
+        timings = {i: list(box.timings[i]) for i in agent_ids}
+        reports = dict(box.reports)
+        rejected = dict(box.rejected)
+    section, arrays = realtime_section(
+        scenario, dt, world_period, world_late, command_age, hold.stops, timings, reports
+    )
+    if tracker is not None:
+        section["tracker"] = tracker.summary() | {"stale_steps": (~tracked_fresh).sum(axis=0).tolist()}
+    if out is not None:
+        np.savez_compressed(out / "realtime.npz", **arrays)
+    extra = {
+        "status": "ok",
+        "clock": "realtime",
+        "run_id": run_id,
+        "ready_s": ready_s,
+        "loop_wall_s": loop_s,
+        "ticks_per_s": ticks / loop_s,
+        "speedup_over_realtime": scenario.duration / loop_s,
+        "observer_chatter_floor_mps": scenario.gains.alpha[0] / rates.control_hz,
+        "rejected_messages": rejected,
+        "realtime": section,
+        "processes": [{"role": "world", "pid": os.getpid()}]
+        + [{"role": f"agent {i}", "pid": box.ready[i]} for i in agent_ids],
+    }
+    return write_results(out, world_scenario, recorder, extra)
+
+
+def _stats(values: np.ndarray) -> dict:
+    """mean / p95 / max (and min) of a sample; None each when it is empty."""
+    if values.size == 0:
+        return {"mean": None, "p95": None, "max": None, "min": None}
+    return {
+        "mean": float(values.mean()),
+        "p95": float(np.percentile(values, 95)),
+        "max": float(values.max()),
+        "min": float(values.min()),
+    }
+
+
+def realtime_section(
+    scenario: Scenario,
+    world_dt: float,
+    world_period: np.ndarray,
+    world_late: np.ndarray,
+    command_age: np.ndarray,
+    watchdog_stops: np.ndarray,
+    timings: dict[int, list[Timing]],
+    reports: dict[int, dict],
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """The ``realtime`` section of metrics.json, and the per-step arrays of realtime.npz.
+
+    Parameters
+    ----------
+    world_period, world_late : (T,)
+        Wall time between the starts of consecutive world steps, and how late each started, s.
+    command_age : (T, N)
+        World ticks between a step and the measurement its held command was computed from
+        (-1: no command yet).
+    timings : per agent id, its TIMING messages in arrival order.
+    reports : per agent id, its REPORT (missing when it never arrived).
+    """
+    rates = scenario.realtime
+    control_dt = 1.0 / rates.control_hz
+    periods = world_period[1:]
+    section = {
+        "world_hz": rates.world_hz,
+        "control_hz": rates.control_hz,
+        "watchdog_s": rates.watchdog_s,
+        "world": {
+            "steps": int(world_period.size),
+            "period_mean_s": float(periods.mean()) if periods.size else None,
+            "period_jitter_s": float(periods.std()) if periods.size else None,
+            "period_max_s": float(periods.max()) if periods.size else None,
+            "missed_deadlines": int((world_late > world_dt).sum()),
+            "max_late_s": float(world_late.max()),
+        },
+        "agents": {},
+    }
+    arrays = {"world_period_s": world_period, "world_late_s": world_late, "command_age_s": command_age * world_dt}
+    for i, steps in timings.items():
+        steps = sorted(steps, key=lambda t: t.step)
+        m = len(scenario.neighbours(i - 1))
+        period = np.array([t.period_s for t in steps[1:]])
+        late = np.array([t.late_s for t in steps])
+        used = [t for t in steps if t.sensing_tick >= 0]
+        ages = np.array([t.neighbour_age_ticks for t in used], dtype=float).reshape(-1, m) * world_dt
+        age_cmd = command_age[:, i - 1]
+        report = reports.get(i)
+        section["agents"][str(i)] = {
+            "steps": len(steps),
+            "stepped": len(used),
+            "halts": len(steps) - len(used),
+            "period_mean_s": float(period.mean()) if period.size else None,
+            "period_jitter_s": float(period.std()) if period.size else None,
+            "period_max_s": float(period.max()) if period.size else None,
+            # The agent's own count when its REPORT arrived (it also counts skipped slots).
+            "missed_deadlines": report["missed_deadlines"] if report else int((late > control_dt).sum()),
+            "neighbour_age_s": _stats(ages.ravel()),
+            "command_age_s": _stats(age_cmd[age_cmd >= 0] * world_dt),
+            "watchdog_stops": int(watchdog_stops[i - 1]),
+            "report": report,
+        }
+        arrays[f"agent{i}_step"] = np.array([t.step for t in steps])
+        arrays[f"agent{i}_period_s"] = np.array([t.period_s for t in steps])
+        arrays[f"agent{i}_late_s"] = late
+        arrays[f"agent{i}_compute_s"] = np.array([t.compute_s for t in steps])
+        arrays[f"agent{i}_sensing_tick"] = np.array([t.sensing_tick for t in steps])
+        arrays[f"agent{i}_neighbour_age_s"] = ages
+    return section, arrays
+
+
+def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
+    d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
+    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
+    return {
+        "tick": tick,
+        "ticks": ticks,
+        "t": float(recorder.t[tick]),
+        "ticks_per_s": rate,
+        "max_distance_error_m": float(np.abs(d).max()),
+        "max_heading_error_rad": float(np.nanmax(np.abs(recorder.heading_errors[tick]), initial=0.0)),
+        "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
+    }

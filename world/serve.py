@@ -1,0 +1,63 @@
+"""The world process of a run: serve every agent its share over Zenoh, then run the clock.
+
+For each agent the world declares a queryable ``zflock/<run_id>/config/<i>`` that answers
+with the agent's plan (:func:`agent_plan`): its :class:`agent.config.AgentConfig` (neighbours,
+distances, gains, its right to v0) and the clock it must run. An agent started with nothing
+but its id and an endpoint queries it (agent/remote.py), so a robot needs no scenario file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import zenoh
+
+from agent.transport import ZenohTransport
+from agent.wire import Codec, Keys
+from world.process import run_world
+from world.realtime import realtime_agent_config, run_realtime_world
+from world.scenario import Scenario
+from world.tracker import PoseTracker
+
+
+def agent_plan(scenario: Scenario, agent_id: int, run_id: str) -> dict:
+    """What agent ``agent_id`` is told: ``{"agent": config dict, "clock": str, "watchdog_s": s}``.
+
+    Under the realtime clock the config's dt is the agent's control period 1/control_hz.
+    """
+    if scenario.clock == "realtime":
+        cfg = realtime_agent_config(scenario, agent_id, run_id)
+    else:
+        cfg = scenario.agent_config(agent_id, run_id)
+    return {"agent": cfg.to_dict(), "clock": scenario.clock, "watchdog_s": scenario.realtime.watchdog_s}
+
+
+def serve_configs(session: zenoh.Session, scenario: Scenario, run_id: str) -> list:
+    """Declare one config queryable per agent; returns them (undeclare before closing)."""
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    queryables = []
+    for i in range(1, scenario.n + 1):
+        reply = codec.config(i, agent_plan(scenario, i, run_id))
+        key = keys.config(i)
+        queryables.append(session.declare_queryable(key, lambda query, key=key, reply=reply: query.reply(key, reply)))
+    return queryables
+
+
+def serve_world(
+    scenario: Scenario, session: zenoh.Session, run_id: str, out: Path | None, *, tracker_key: str | None = None
+) -> dict:
+    """Serve the agents' configs and run the world of ``scenario`` on ``session``.
+
+    ``tracker_key`` runs the realtime world in tracker mode, poses from that pose feed.
+    Returns the metrics; raises WorldError when the run fails.
+    """
+    queryables = serve_configs(session, scenario, run_id)
+    try:
+        with ZenohTransport(session) as transport:
+            if scenario.clock == "lockstep":
+                return run_world(scenario, transport, run_id, out)
+            tracker = None if tracker_key is None else PoseTracker(transport, tracker_key, scenario.n)
+            return run_realtime_world(scenario, transport, run_id, out, tracker=tracker)
+    finally:
+        for q in queryables:
+            q.undeclare()

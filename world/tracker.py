@@ -1,0 +1,192 @@
+"""Tracker mode: poses from a pose feed (motion capture, overhead camera) instead of integration.
+
+A bridge publishes :class:`agent.wire.PoseFrame` messages on a Zenoh key (``zflock/tracker/
+poses`` by default; the format is in agent/wire.py). :class:`PoseTracker` keeps the newest
+pose of every robot and when it arrived; the realtime world turns those poses into the very
+same body-frame measurements as in simulation (world/sensing.py).
+
+:func:`run_pose_feed` is a small pose-feed simulator standing in for robots and a tracker:
+it holds each robot's newest command heard on the run's command keys (with the robots'
+firmware watchdog and actuator limits), integrates the unicycles at its own rate and
+publishes the poses, optionally with Gaussian tracking noise. ``python -m world.tracker``
+runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import zenoh
+
+from agent.lifecycle import die_with_parent, end_on_signals
+from agent.transport import Transport, ZenohTransport, zenoh_config
+from agent.wire import POSE_FEED_KEY, Codec, Keys, Kind, PoseFrame, WireError, decode_pose_frame, encode_pose_frame
+from world.kinematics import clamp_inputs, unicycle_step
+from world.process import WorldError
+from world.realtime import CommandHold, placeholder_commands
+from world.scenario import Scenario, ScenarioError, load_scenario
+
+
+class PoseTracker:
+    """The newest tracked pose of robots 1..n, fed by a pose-feed key.
+
+    Parameters
+    ----------
+    transport : Transport
+    key : str
+        The pose feed's key expression.
+    n : int
+        Number of robots (ids 1..n); rows of other ids are counted and ignored.
+    """
+
+    def __init__(self, transport: Transport, key: str, n: int):
+        self.n = n
+        self._changed = threading.Condition()
+        self._poses = np.full((n, 3), np.nan)
+        self._seq = np.full(n, -1)
+        self._arrival = np.full(n, -np.inf)
+        self.frames = 0
+        self.rejected: Counter = Counter()
+        transport.subscribe(key, self._on_frame)
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        now = time.monotonic()
+        try:
+            frame = decode_pose_frame(payload)
+        except WireError as exc:
+            with self._changed:
+                self.rejected[exc.reason] += 1
+            return
+        with self._changed:
+            self.frames += 1
+            for robot, pose in zip(frame.ids, frame.poses):
+                if robot > self.n:
+                    self.rejected["unknown robot"] += 1
+                elif frame.seq > self._seq[robot - 1]:
+                    self._poses[robot - 1] = pose
+                    self._seq[robot - 1] = frame.seq
+                    self._arrival[robot - 1] = now
+            self._changed.notify_all()
+
+    def wait_for_all(self, timeout_s: float) -> np.ndarray:
+        """Block until every robot has been tracked once; its poses (n, 3). WorldError on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while (self._seq < 0).any():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    missing = (np.nonzero(self._seq < 0)[0] + 1).tolist()
+                    raise WorldError(f"tracker: no pose of robots {missing} within {timeout_s:g} s")
+                self._changed.wait(remaining)
+            return self._poses.copy()
+
+    def poses(self, now: float, stale_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(newest poses (n, 3) [x m, y m, theta rad], fresh (n,): arrived within stale_s)."""
+        with self._changed:
+            return self._poses.copy(), now - self._arrival <= stale_s
+
+    def summary(self) -> dict:
+        with self._changed:
+            return {"frames": self.frames, "rejected": dict(self.rejected)}
+
+
+def run_pose_feed(
+    scenario: Scenario,
+    transport: Transport,
+    run_id: str,
+    *,
+    key: str = POSE_FEED_KEY,
+    rate_hz: float = 120.0,
+    noise_std: tuple[float, float] = (0.0, 0.0),
+    stop: threading.Event | None = None,
+) -> int:
+    """Simulate the robots of ``scenario`` and publish their poses until ``stop`` is set.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Integration and publishing rate, Hz (120 Hz, a common motion-capture rate).
+    noise_std : (position m, heading rad)
+        Gaussian tracking noise added to the published poses (not to the simulated ones).
+
+    Returns the number of frames published.
+    """
+    stop = stop or threading.Event()
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    n, dt = scenario.n, 1.0 / rate_hz
+    hold = CommandHold(placeholder_commands(scenario), scenario.realtime.watchdog_s)
+
+    def on_command(agent: int):
+        def deliver(key: str, payload: bytes) -> None:
+            try:
+                kind, sender, _, body = codec.decode(payload)
+            except WireError:
+                return
+            if kind is Kind.COMMAND and sender == agent:
+                hold.update(agent - 1, body, time.monotonic())
+
+        return deliver
+
+    for i in range(1, n + 1):
+        transport.subscribe(keys.command(i), on_command(i))
+    publish = transport.publisher(key)
+    rng = np.random.default_rng([scenario.seed, 2])
+    poses = scenario.resolved_initial_poses().copy()
+    ids = tuple(range(1, n + 1))
+    start = time.monotonic()
+    seq = 0
+    while not stop.wait(max(0.0, start + seq * dt - time.monotonic())):
+        measured = poses.copy()
+        if noise_std[0] > 0 or noise_std[1] > 0:
+            measured[:, :2] += noise_std[0] * rng.standard_normal((n, 2))
+            measured[:, 2] += noise_std[1] * rng.standard_normal(n)
+        publish(encode_pose_frame(PoseFrame(seq, seq * dt, ids, measured)))
+        _, raw, _ = hold.snapshot(time.monotonic())
+        poses = unicycle_step(poses, clamp_inputs(raw, scenario.v_max, scenario.w_max), dt)
+        seq += 1
+    return seq
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m world.tracker``: the pose-feed simulator as a process."""
+    parser = argparse.ArgumentParser(prog="python -m world.tracker", description=run_pose_feed.__doc__)
+    parser.add_argument("--scenario", required=True, help="built-in name or TOML file (robots, initial poses)")
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--run-id", required=True, help="the run whose commands drive the robots")
+    parser.add_argument("--key", default=POSE_FEED_KEY, help="pose feed key expression")
+    parser.add_argument("--rate", type=float, default=120.0, help="Hz")
+    parser.add_argument("--noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("POS_M", "HEADING_RAD"))
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
+    parser.add_argument("--mode", default="peer", choices=["peer", "client"])
+    parser.add_argument("--zenoh-config", default=None)
+    parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
+    args = parser.parse_args(argv)
+    end_on_signals()
+    die_with_parent(args.parent_pid)
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    if args.seed is not None:
+        scenario = scenario.with_seed(args.seed)
+    conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    try:
+        with zenoh.open(conf) as session, ZenohTransport(session) as transport:
+            run_pose_feed(scenario, transport, args.run_id, key=args.key, rate_hz=args.rate, noise_std=tuple(args.noise))
+    except SystemExit:
+        return 0
+    except zenoh.ZError as exc:
+        print(f"pose feed: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
