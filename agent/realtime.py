@@ -10,8 +10,9 @@ Readiness is proven exactly as in lockstep (HELLO on the estimate key until the 
 READY once the world's PROBE and every neighbour have been heard); the run starts with the
 first measurement. Each step's timing goes to the world (TIMING on the command key: period,
 lateness, compute time, the world tick of the measurement used and the age of every
-neighbour message used); after STOP the agent sends its totals (REPORT: CPU time per step,
-peak RSS, missed deadlines, halts).
+neighbour message used, in batches of about 0.5 s); after STOP the agent sends its totals
+(REPORT: the control step's CPU time, the whole process's CPU time per step, peak RSS,
+missed deadlines, halts).
 
 Ages are counted in world ticks, the one clock every host shares in a run: the age of
 neighbour j's message is the tick of the measurement this step used minus the tick of the
@@ -37,6 +38,35 @@ from agent.process import AgentError
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import Codec, Estimate, Keys, Kind, Timing, WireError
+
+
+TIMING_BATCH_S = 0.5  # steps are reported in batches of about this long: fewer messages
+
+
+class _TimingBatch:
+    """Consecutive steps' timing, sent as one TIMING message."""
+
+    def __init__(self, sender: int, m: int, size: int):
+        self.sender, self.m, self.size = sender, m, size
+        self.rows: list[tuple] = []
+
+    def add(self, step: int, period: float, late: float, compute: float, sensing_tick: int, ages: list[int]) -> bool:
+        """Append one step; True when the batch is full."""
+        self.rows.append((step, period, late, compute, sensing_tick, ages))
+        return len(self.rows) >= self.size
+
+    def flush(self) -> Timing:
+        steps, period, late, compute, ticks, ages = zip(*self.rows)
+        self.rows = []
+        return Timing(
+            self.sender,
+            np.array(steps),
+            np.array(period),
+            np.array(late),
+            np.array(compute),
+            np.array(ticks),
+            np.array(ages, dtype=int).reshape(len(steps), self.m),
+        )
 
 
 @dataclass
@@ -187,8 +217,9 @@ def run_realtime_agent(
 
     # --- the loop ---------------------------------------------------------------------
     period = cfg.dt
+    batch = _TimingBatch(me, len(neighbours), max(1, round(TIMING_BATCH_S / period)))
     missed = halts = 0
-    compute_total = 0.0
+    step_cpu = 0.0
     cpu_start = time.process_time()
     next_deadline = time.monotonic()
     previous_start = None
@@ -207,17 +238,15 @@ def run_realtime_agent(
                 break
             received = [box.estimates.get(j) for j in neighbours]
         start = time.monotonic()
-        late = start - next_deadline
         sensing, arrival = body.newest()
-        compute = 0.0
         if start - arrival > watchdog_s or any(e is None for e in received):
             # A stale measurement halts the robot; so does a neighbour not heard yet (only
             # possible in the first periods): there is nothing sound to compute from.
             body.halt()
             halts += 1
-            sensing_tick, ages = -1, ()
+            compute, sensing_tick, ages = 0.0, -1, [0] * len(neighbours)
         else:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             result = agent_step(
                 cfg,
                 state,
@@ -226,17 +255,15 @@ def run_realtime_agent(
                 np.stack([e.velocity for e in received]),
             )
             compute = time.perf_counter() - t0
-            compute_total += compute
+            step_cpu += time.thread_time() - c0
             send_estimate(codec.estimate(result.estimate))
             body.drive(result.command)
             state = result.state
             sensing_tick = sensing.tick
-            ages = tuple(sensing.tick - (e.tick - 1) for e in received)
-        send_command(
-            codec.timing(
-                Timing(me, step, 0.0 if previous_start is None else start - previous_start, late, compute, sensing_tick, ages)
-            )
-        )
+            ages = [sensing.tick - (e.tick - 1) for e in received]
+        period_s = 0.0 if previous_start is None else start - previous_start
+        if batch.add(step, period_s, start - next_deadline, compute, sensing_tick, ages):
+            send_command(codec.timing(batch.flush()))
         previous_start = start
         step += 1
         next_deadline += period
@@ -250,16 +277,16 @@ def run_realtime_agent(
 
     cpu = time.process_time() - cpu_start
     body.halt()
+    if batch.rows:
+        send_command(codec.timing(batch.flush()))
     report.steps = step
-    stepped = step - halts
     report.totals = {
         "steps": step,
         "halts": halts,
         "missed_deadlines": missed,
         "rate_hz": 1.0 / period,
-        "cpu_s": cpu,
-        "cpu_per_step_us": 1e6 * cpu / max(step, 1),
-        "compute_per_step_us": 1e6 * compute_total / max(stepped, 1),
+        "process_cpu_per_step_us": 1e6 * cpu / max(step, 1),
+        "step_cpu_us": 1e6 * step_cpu / max(step - halts, 1),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "rejected": dict(report.rejected),
     }

@@ -177,33 +177,33 @@ class Command:
 
 @dataclass(frozen=True)
 class Timing:
-    """One realtime control step of agent ``sender``, for the world's record.
+    """A batch of consecutive realtime control steps of agent ``sender``, for the record.
 
     Attributes
     ----------
-    step : int
-        The agent's own loop count (0, 1, ...).
-    period_s : float
-        Wall time since the previous step started, s (0 for the first).
-    late_s : float
-        How far after its deadline this step started, s.
-    compute_s : float
-        Wall time of the control computation of this step, s.
-    sensing_tick : int
-        World tick of the measurement used (-1: the step halted, no measurement fresh).
-    neighbour_age_ticks : (m,) ints
+    steps : (S,) ints
+        The agent's own loop counts (0, 1, ...).
+    period_s : (S,)
+        Wall time since the previous step started, s (0 for step 0).
+    late_s : (S,)
+        How far after its deadline each step started, s.
+    compute_s : (S,)
+        Wall time of each step's control computation, s.
+    sensing_tick : (S,) ints
+        World tick of the measurement used (-1: the step halted instead).
+    neighbour_age_ticks : (S, m) ints
         Per neighbour (agent's order): world ticks between the measurement the neighbour's
-        message was computed from and the one this step used (negative: the neighbour's
-        is the newer one).
+        message was computed from and the one the step used (negative: the neighbour's is
+        newer). Rows of halted steps are zero.
     """
 
     sender: int
-    step: int
-    period_s: float
-    late_s: float
-    compute_s: float
-    sensing_tick: int
-    neighbour_age_ticks: tuple[int, ...]
+    steps: np.ndarray
+    period_s: np.ndarray
+    late_s: np.ndarray
+    compute_s: np.ndarray
+    sensing_tick: np.ndarray
+    neighbour_age_ticks: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -278,8 +278,12 @@ class Codec:
         return self._pack(Kind.CONFIG, WORLD_ID, agent, [plan])
 
     def timing(self, t: Timing) -> bytes:
-        body = [t.period_s, t.late_s, t.compute_s, t.sensing_tick, [int(a) for a in t.neighbour_age_ticks]]
-        return self._pack(Kind.TIMING, t.sender, t.step, body)
+        ages = np.asarray(t.neighbour_age_ticks, dtype=int)
+        body = [
+            _ints(t.steps), _floats(t.period_s), _floats(t.late_s), _floats(t.compute_s),
+            _ints(t.sensing_tick), ages.shape[1], _ints(ages),
+        ]
+        return self._pack(Kind.TIMING, t.sender, int(t.steps[0]), body)
 
     def report(self, sender: int, body: dict) -> bytes:
         return self._pack(Kind.REPORT, sender, -1, [body])
@@ -352,10 +356,20 @@ class Codec:
                 raise WireError(f"{kind.name.lower()} body")
             return info
         if kind is Kind.TIMING:
-            period, late, compute, sensing_tick, ages = body
-            if type(sensing_tick) is not int or not isinstance(ages, list) or any(type(a) is not int for a in ages):
+            steps, period, late, compute, sensing_tick, m, ages = body
+            steps = _int_vector(steps, None)
+            size = steps.size
+            if type(m) is not int or m < 0 or size == 0:
                 raise WireError("timing body")
-            return Timing(sender, tick, _finite(period), _finite(late), _finite(compute), sensing_tick, tuple(ages))
+            return Timing(
+                sender,
+                steps,
+                _vector(period, size),
+                _vector(late, size),
+                _vector(compute, size),
+                _int_vector(sensing_tick, size),
+                _int_vector(ages, size * m).reshape(size, m),
+            )
         if kind is Kind.POSES:
             t, ids, flat = body
             if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
@@ -391,6 +405,18 @@ class Codec:
             u=_vector(u, 2),
             estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
         )
+
+
+def _ints(values) -> list[int]:
+    return np.asarray(values, dtype=int).ravel().tolist()
+
+
+def _int_vector(values: object, size: int | None) -> np.ndarray:
+    if not isinstance(values, list) or (size is not None and len(values) != size):
+        raise WireError("wrong vector length")
+    if any(type(x) is not int for x in values):
+        raise WireError("non-integer value")
+    return np.array(values, dtype=int)
 
 
 def _finite(x: object) -> float:

@@ -304,6 +304,9 @@ def _stats(values: np.ndarray) -> dict:
     }
 
 
+_TIMING_ARRAYS = ("steps", "period_s", "late_s", "compute_s", "sensing_tick", "neighbour_age_ticks")
+
+
 def realtime_section(
     scenario: Scenario,
     world_dt: float,
@@ -323,7 +326,7 @@ def realtime_section(
     command_age : (T, N)
         World ticks between a step and the measurement its held command was computed from
         (-1: no command yet).
-    timings : per agent id, its TIMING messages in arrival order.
+    timings : per agent id, its TIMING batches in arrival order.
     reports : per agent id, its REPORT (missing when it never arrived).
     """
     rates = scenario.realtime
@@ -344,35 +347,35 @@ def realtime_section(
         "agents": {},
     }
     arrays = {"world_period_s": world_period, "world_late_s": world_late, "command_age_s": command_age * world_dt}
-    for i, steps in timings.items():
-        steps = sorted(steps, key=lambda t: t.step)
+    for i, batches in timings.items():
         m = len(scenario.neighbours(i - 1))
-        period = np.array([t.period_s for t in steps[1:]])
-        late = np.array([t.late_s for t in steps])
-        used = [t for t in steps if t.sensing_tick >= 0]
-        ages = np.array([t.neighbour_age_ticks for t in used], dtype=float).reshape(-1, m) * world_dt
+        if batches:
+            order = np.argsort(np.concatenate([b.steps for b in batches]), kind="stable")
+            cat = {f: np.concatenate([getattr(b, f) for b in batches])[order] for f in _TIMING_ARRAYS}
+        else:
+            cat = {f: np.zeros((0, m) if f == "neighbour_age_ticks" else 0) for f in _TIMING_ARRAYS}
+        used = cat["sensing_tick"] >= 0
+        period = cat["period_s"][1:]
+        ages = cat["neighbour_age_ticks"][used] * world_dt
         age_cmd = command_age[:, i - 1]
         report = reports.get(i)
         section["agents"][str(i)] = {
-            "steps": len(steps),
-            "stepped": len(used),
-            "halts": len(steps) - len(used),
+            "steps": int(cat["steps"].size),
+            "stepped": int(used.sum()),
+            "halts": int((~used).sum()),
             "period_mean_s": float(period.mean()) if period.size else None,
             "period_jitter_s": float(period.std()) if period.size else None,
             "period_max_s": float(period.max()) if period.size else None,
             # The agent's own count when its REPORT arrived (it also counts skipped slots).
-            "missed_deadlines": report["missed_deadlines"] if report else int((late > control_dt).sum()),
+            "missed_deadlines": report["missed_deadlines"] if report else int((cat["late_s"] > control_dt).sum()),
             "neighbour_age_s": _stats(ages.ravel()),
             "command_age_s": _stats(age_cmd[age_cmd >= 0] * world_dt),
             "watchdog_stops": int(watchdog_stops[i - 1]),
             "report": report,
         }
-        arrays[f"agent{i}_step"] = np.array([t.step for t in steps])
-        arrays[f"agent{i}_period_s"] = np.array([t.period_s for t in steps])
-        arrays[f"agent{i}_late_s"] = late
-        arrays[f"agent{i}_compute_s"] = np.array([t.compute_s for t in steps])
-        arrays[f"agent{i}_sensing_tick"] = np.array([t.sensing_tick for t in steps])
-        arrays[f"agent{i}_neighbour_age_s"] = ages
+        for f in _TIMING_ARRAYS:
+            name = "neighbour_age_s" if f == "neighbour_age_ticks" else f
+            arrays[f"agent{i}_{name}"] = cat[f] * world_dt if f == "neighbour_age_ticks" else cat[f]
     return section, arrays
 
 

@@ -1,0 +1,269 @@
+"""A run whose processes are spread over hosts, as a HOSTS.toml file says.
+
+    port = 7447                 # the router's TCP port
+    subnet = "10.77.0.0/24"     # local runs: the subnet of the namespaces
+
+    [[hosts]]
+    name = "base"
+    address = "10.77.0.1"       # where the host's processes bind
+    router = true               # this host runs the Zenoh router (exactly one host)
+    world = true                # and the world (exactly one host)
+
+    [[hosts]]
+    name = "robot-a"
+    address = "10.77.0.2"
+    agents = [1, 2]             # every agent of the scenario on exactly one host
+    mode = "peer"               # peer: listen on the address, talk to peers directly;
+                                # client (default): everything through the router
+
+``zflock run --hosts HOSTS.toml`` runs it on this machine with one network namespace per host
+(tools/netns.py, as root); agents start with only their id and the router's endpoint and
+fetch their share of the run from the world. For real machines, ``--print`` gives the
+command to run on each host instead.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import queue
+import select
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from agent.wire import Codec
+from tools.launcher import Child, RunResult, _end_all, _finish, _supervise, new_run_id
+from tools.netns import NetnsError, NetnsLab
+from tools.router import READY_LINE
+from world.scenario import Scenario
+
+MODES = ("client", "peer")
+ROUTER_READY_TIMEOUT_S = 30.0
+
+
+class HostsError(ValueError):
+    """An invalid hosts file; one line: ``file: field: problem``."""
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    address: str
+    router: bool
+    world: bool
+    agents: tuple[int, ...]
+    mode: str
+
+
+@dataclass(frozen=True)
+class HostsPlan:
+    source: str
+    port: int
+    subnet: str
+    hosts: tuple[Host, ...]
+
+    @property
+    def router(self) -> Host:
+        return next(h for h in self.hosts if h.router)
+
+    @property
+    def world(self) -> Host:
+        return next(h for h in self.hosts if h.world)
+
+    @property
+    def router_endpoint(self) -> str:
+        return f"tcp/{self.router.address}:{self.port}"
+
+    def check_agents(self, n: int) -> None:
+        """Every agent 1..n on exactly one host, or HostsError."""
+        placed = sorted(a for h in self.hosts for a in h.agents)
+        if placed != list(range(1, n + 1)):
+            raise HostsError(f"{self.source}: hosts.agents: the scenario has agents 1..{n}, the hosts place {placed}")
+
+
+def load_hosts(path: str | Path) -> HostsPlan:
+    """Read and validate a hosts file (format in this module's docstring)."""
+    source = str(path)
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise HostsError(f"{source}: cannot read: {exc}")
+    except tomllib.TOMLDecodeError as exc:
+        raise HostsError(f"{source}: TOML syntax error: {exc}")
+
+    def fail(field: str, problem: str) -> HostsError:
+        return HostsError(f"{source}: {field}: {problem}")
+
+    unknown = set(data) - {"port", "subnet", "hosts"}
+    if unknown:
+        raise fail(sorted(unknown)[0], "unknown key")
+    port = data.get("port", 7447)
+    if type(port) is not int or not 0 < port < 65536:
+        raise fail("port", f"expected a TCP port, got {port!r}")
+    subnet = data.get("subnet", "10.77.0.0/24")
+    try:
+        ipaddress.ip_network(subnet)
+    except (TypeError, ValueError) as exc:
+        raise fail("subnet", str(exc))
+    rows = data.get("hosts")
+    if not isinstance(rows, list) or not rows:
+        raise fail("hosts", "expected a non-empty array of [[hosts]] tables")
+    hosts = []
+    for k, row in enumerate(rows):
+        where = f"hosts[{k}]"
+        if not isinstance(row, dict):
+            raise fail(where, "expected a table")
+        unknown = set(row) - {"name", "address", "router", "world", "agents", "mode"}
+        if unknown:
+            raise fail(f"{where}.{sorted(unknown)[0]}", "unknown key")
+        name, address = row.get("name"), row.get("address")
+        if not isinstance(name, str) or not name:
+            raise fail(f"{where}.name", "missing or not a string")
+        try:
+            ipaddress.IPv4Address(address)
+        except (TypeError, ValueError):
+            raise fail(f"{where}.address", f"expected an IPv4 address, got {address!r}")
+        agents = row.get("agents", [])
+        if not isinstance(agents, list) or any(type(a) is not int for a in agents):
+            raise fail(f"{where}.agents", f"expected a list of agent ids, got {agents!r}")
+        flags = {key: row.get(key, False) for key in ("router", "world")}
+        for key, value in flags.items():
+            if type(value) is not bool:
+                raise fail(f"{where}.{key}", f"expected true or false, got {value!r}")
+        mode = row.get("mode", "client")
+        if mode not in MODES:
+            raise fail(f"{where}.mode", f"{mode!r} is not one of {', '.join(MODES)}")
+        hosts.append(Host(name, address, flags["router"], flags["world"], tuple(agents), mode))
+    for key in ("router", "world"):
+        count = sum(getattr(h, key) for h in hosts)
+        if count != 1:
+            raise fail("hosts", f"exactly one host must have {key} = true, {count} do")
+    for key in ("name", "address"):
+        values = [getattr(h, key) for h in hosts]
+        if len(set(values)) != len(values):
+            raise fail("hosts", f"two hosts have the same {key}")
+    return HostsPlan(source, port, subnet, tuple(hosts))
+
+
+def host_commands(
+    plan: HostsPlan, scenario_source: str, run_id: str, scenario: Scenario, out: str
+) -> dict[str, list[tuple[str, list[str]]]]:
+    """Per host, its processes as (role, ``python`` arguments), the router first."""
+    router = plan.router_endpoint
+    commands = {}
+    for h in plan.hosts:
+        cmds = []
+        if h.router:
+            cmds.append(("router", ["-m", "tools.router", "--listen", f"tcp/{h.address}:{plan.port}"]))
+        if h.world:
+            world = ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", out,
+                     "--run-id", run_id, "--clock", scenario.clock]
+            cmds.append(("world", world + _zenoh_args(h, router)))
+        for i in h.agents:
+            cmds.append((f"agent {i}", ["-m", "agent", "--id", str(i), "--run-id", run_id, *_zenoh_args(h, router)]))
+        commands[h.name] = cmds
+    return commands
+
+
+def _zenoh_args(host: Host, router: str) -> list[str]:
+    args = ["--mode", host.mode, "--connect", router]
+    if host.mode == "peer":
+        args += ["--listen", f"tcp/{host.address}:0"]
+    return args
+
+
+def print_commands(plan: HostsPlan, scenario_source: str, run_id: str, scenario: Scenario) -> str:
+    """The commands to run on each real machine, router host first, as shell text."""
+    commands = host_commands(plan, scenario_source, run_id, scenario, f"runs/{run_id}")
+    lines = [f"# run {run_id}: start the router first, then the world and the agents (any order)"]
+    for h in sorted(plan.hosts, key=lambda h: not h.router):
+        lines.append(f"\n# on {h.name} ({h.address})")
+        lines.extend("python3 " + " ".join(args) for _, args in commands[h.name])
+    return "\n".join(lines) + "\n"
+
+
+def launch_hosts(
+    scenario: Scenario,
+    scenario_source: str,
+    out: Path,
+    plan: HostsPlan,
+    *,
+    run_id: str | None = None,
+    python: str = sys.executable,
+) -> RunResult:
+    """Run ``scenario`` with one network namespace per host of ``plan``; returns at the end.
+
+    Every process is ended on success, failure and Ctrl-C, and every namespace removed.
+    """
+    plan.check_agents(scenario.n)
+    run_id = run_id or new_run_id()
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    me = str(os.getpid())
+    start = time.perf_counter()
+    children: list[Child] = []
+    failure = ""
+    commands = host_commands(plan, scenario_source, run_id, scenario, str(out))
+
+    def spawn(prefix: list[str], role: str, args: list[str], stdout=None) -> Child:
+        name = role.replace(" ", "_")
+        log = logs / f"{name}.log"
+        with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as sink:
+            popen = subprocess.Popen(
+                [*prefix, python, *args, "--parent-pid", me],
+                stdout=stdout or sink, stderr=err, start_new_session=True,
+            )
+        children.append(Child(role, popen, log))
+        return children[-1]
+
+    try:
+        with NetnsLab([(h.name, h.address) for h in plan.hosts], plan.subnet) as lab:
+            try:
+                (_, router_args), *_ = commands[plan.router.name]
+                router = spawn(lab.exec_prefix(plan.router.name), "router", router_args, stdout=subprocess.PIPE)
+                failure = _wait_router(router)
+                if not failure:
+                    for h in plan.hosts:
+                        for role, args in commands[h.name]:
+                            if role != "router":
+                                spawn(lab.exec_prefix(h.name), role, args)
+                    world = next(c for c in children if c.role == "world")
+                    # The launcher is outside every namespace: no status stream, exits only.
+                    failure = _supervise(children, world, queue.SimpleQueue(), Codec(run_id, 1), None, [router])
+            except KeyboardInterrupt:
+                failure = "interrupted (Ctrl-C): every process of the run was ended"
+            finally:
+                _end_all(children)
+                for c in children:
+                    if c.popen.stdout is not None:
+                        c.popen.stdout.close()
+    except NetnsError as exc:
+        failure = failure or f"network namespaces: {exc}"
+    return _finish(out, scenario, children, failure, time.perf_counter() - start)
+
+
+def _wait_router(router: Child) -> str:
+    """'' once the router printed its ready line, else what went wrong."""
+    deadline = time.monotonic() + ROUTER_READY_TIMEOUT_S
+    pipe = router.popen.stdout
+    line = b""
+    while time.monotonic() < deadline:
+        readable, _, _ = select.select([pipe], [], [], max(0.0, deadline - time.monotonic()))
+        if not readable:
+            break
+        chunk = os.read(pipe.fileno(), 4096)
+        if not chunk:
+            break
+        line += chunk
+        if READY_LINE.encode() in line:
+            return ""
+    rc = router.popen.poll()
+    detail = router.last_error_line()
+    return f"router (pid {router.popen.pid}) not listening" + (f" (exit code {rc})" if rc is not None else "") + (
+        f": {detail}" if detail else ""
+    )
