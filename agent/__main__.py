@@ -39,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-wheel", type=float, default=None, help="diffdrive: rad/s (overrides the preset)")
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
-    parser.add_argument("--mode", default="peer", choices=["peer", "client"])
+    parser.add_argument("--mode", default=None, choices=["peer", "client"], help="default: the config file's, else peer")
     parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     return parser
@@ -72,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"agent: {args.config}: cannot load config: {exc}", file=sys.stderr)
             return 2
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    # A robot may boot before its router, and a TLS handshake on a loaded host can fail
+    # once: keep connecting for as long as the agent waits for a world.
+    conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))
     body = None
     try:
         with zenoh.open(conf) as session:

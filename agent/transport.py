@@ -21,7 +21,7 @@ LivelinessCallback = Callable[[str, bool], None]
 
 
 def zenoh_config(
-    mode: str = "peer",
+    mode: str | None = "peer",
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | None = None,
@@ -30,10 +30,12 @@ def zenoh_config(
 
     Multicast scouting is off (reproducible runs that never leave the given endpoints), and
     ``open`` does not wait for scouted peers (it returns in milliseconds; readiness is proven
-    by the run's own handshake instead).
+    by the run's own handshake instead). ``mode=None`` keeps the file's mode (a TLS client
+    preset must stay a client), or peer without a file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not config_file:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
     if listen is not None:

@@ -97,17 +97,37 @@ def _progress() -> Progress:
     )
 
 
+ClockOpt = Annotated[Optional[str], typer.Option("--clock", help="lockstep | realtime (default: the scenario's)")]
+
+
 @app.command()
 def run(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    clock: ClockOpt = None,
+    tracker: Annotated[bool, typer.Option("--tracker", help="world in tracker mode, fed by the pose-feed simulator")] = False,
+    hosts: Annotated[Optional[Path], typer.Option("--hosts", help="spread the processes over hosts (HOSTS.toml)")] = None,
+    print_only: Annotated[bool, typer.Option("--print", help="with --hosts: print each host's commands, run nothing")] = False,
 ) -> None:
-    """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback."""
+    """Run a scenario as separate processes (one world, one per agent) over Zenoh on loopback.
+
+    With --hosts the processes go to the hosts of the file: network namespaces on this
+    machine (as root), or, with --print, the commands to run on real machines.
+    """
     from tools.launcher import launch_run
 
     s = _load(scenario, seed)
+    if clock is not None:
+        try:
+            s = s.with_clock(clock)
+        except ScenarioError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
     folder = _out(out, s)
+    if hosts is not None:
+        _run_on_hosts(s, scenario, folder, hosts, print_only)
+        return
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     with _progress() as progress:
         task = progress.add_task(f"{s.name} ({s.n} agents + world)", total=s.ticks, info="starting")
@@ -119,7 +139,7 @@ def run(
             )
             progress.update(task, completed=status["tick"] + 1, info=info)
 
-        result = launch_run(s, scenario, folder, on_status=on_status)
+        result = launch_run(s, scenario, folder, on_status=on_status, tracker=tracker)
     if not result.ok:
         typer.echo(f"error: run failed: {result.failure}", err=True)
         typer.echo(f"logs: {folder / 'logs'}", err=True)
@@ -149,6 +169,86 @@ def list_scenarios() -> None:
     """List the built-in scenarios."""
     for name in builtin_names():
         console.print(name)
+
+
+def _run_on_hosts(s: Scenario, source: str, folder: Path, hosts_file: Path, print_only: bool) -> None:
+    from tools.hosts import HostsError, launch_hosts, load_hosts, print_commands
+    from tools.launcher import new_run_id
+
+    try:
+        plan = load_hosts(hosts_file)
+        plan.check_agents(s.n)
+    except HostsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    if print_only:
+        typer.echo(print_commands(plan, source, new_run_id(), s), nl=False)
+        return
+    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    with console.status(f"{s.name}: {s.n} agents + world + router on {len(plan.hosts)} hosts (network namespaces)"):
+        result = launch_hosts(s, source, folder, plan)
+    if not result.ok:
+        typer.echo(f"error: run failed: {result.failure}", err=True)
+        typer.echo(f"logs: {folder / 'logs'}", err=True)
+        raise typer.Exit(1)
+    _summary(result.metrics, folder)
+
+
+PASS_THROUGH = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+
+
+@app.command(context_settings=PASS_THROUGH)
+def router(ctx: typer.Context) -> None:
+    """A Zenoh router: --listen tcp/HOST:PORT [--config deploy/router.json5] (--help for all)."""
+    from tools.router import main as router_main
+
+    raise typer.Exit(router_main(ctx.args))
+
+
+@app.command(context_settings=PASS_THROUGH)
+def world(ctx: typer.Context) -> None:
+    """The world of a run: SCENARIO --listen ENDPOINT [--clock realtime] [--tracker] (--help for all)."""
+    from world.__main__ import main as world_main
+
+    args = ctx.args
+    if args and not args[0].startswith("-"):
+        args = ["--scenario", *args]
+    raise typer.Exit(world_main(args))
+
+
+@app.command(context_settings=PASS_THROUGH)
+def agent(ctx: typer.Context) -> None:
+    """One agent: --id I --connect tcp/ROUTER:PORT; fetches its config from the world (--help for all)."""
+    from agent.__main__ import main as agent_main
+
+    raise typer.Exit(agent_main(ctx.args))
+
+
+@app.command(context_settings=PASS_THROUGH)
+def posefeed(ctx: typer.Context) -> None:
+    """The pose-feed simulator for tracker mode: --scenario S --run-id R --connect E (--help for all)."""
+    from world.tracker import main as feed_main
+
+    raise typer.Exit(feed_main(ctx.args))
+
+
+@app.command()
+def secure(
+    directory: Annotated[Path, typer.Argument(help="where certificates and json5 files go")],
+    agents: Annotated[int, typer.Option("--agents", help="number of agents")] = 5,
+    address: Annotated[list[str], typer.Option("--address", help="router address (repeatable)")] = ["127.0.0.1"],
+    port: Annotated[int, typer.Option("--port")] = 7447,
+) -> None:
+    """Write a CA, one certificate per process and the TLS + ACL json5 files (needs openssl)."""
+    from tools.secure import SecureError, write_secure_setup
+
+    try:
+        files = write_secure_setup(directory, agents, address, port)
+    except SecureError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    for name, path in files.items():
+        console.print(f"{name}: {path}")
 
 
 def _sigterm_as_interrupt(signum, frame):

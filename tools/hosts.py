@@ -182,8 +182,15 @@ def print_commands(plan: HostsPlan, scenario_source: str, run_id: str, scenario:
     lines = [f"# run {run_id}: start the router first, then the world and the agents (any order)"]
     for h in sorted(plan.hosts, key=lambda h: not h.router):
         lines.append(f"\n# on {h.name} ({h.address})")
-        lines.extend("python3 " + " ".join(args) for _, args in commands[h.name])
+        lines.extend(" ".join(_as_zflock(role, args)) for role, args in commands[h.name])
     return "\n".join(lines) + "\n"
+
+
+def _as_zflock(role: str, args: list[str]) -> list[str]:
+    """``python -m X ...`` arguments as the equivalent ``zflock`` command line."""
+    if role == "world":  # -m world --scenario SRC ...
+        return ["zflock", "world", args[3], *args[4:]]
+    return ["zflock", role.split()[0], *args[2:]]
 
 
 def launch_hosts(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -13,18 +14,21 @@ from agent.transport import zenoh_config
 from agent.wire import POSE_FEED_KEY
 from world.process import WorldError
 from world.scenario import CLOCKS, ScenarioError, load_scenario
+from tools.launcher import new_run_id
 from world.serve import serve_world
+
+CONNECT_TIMEOUT_MS = 30_000
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m world", description=__doc__)
     parser.add_argument("--scenario", required=True, help="built-in name or TOML file")
     parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--out", required=True, help="run folder")
-    parser.add_argument("--run-id", required=True)
+    parser.add_argument("--out", default=None, help="run folder (default runs/<name>-<run id>)")
+    parser.add_argument("--run-id", default=None, help="default: a new one")
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
-    parser.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
+    parser.add_argument("--mode", default=None, choices=["peer", "client", "router"], help="default: the config file's, else peer")
     parser.add_argument("--zenoh-config", default=None)
     parser.add_argument("--clock", default=None, choices=CLOCKS, help="override the scenario's clock")
     parser.add_argument(
@@ -46,10 +50,15 @@ def main(argv: list[str] | None = None) -> int:
         args.clock = "realtime"
     if args.clock is not None:
         scenario = scenario.with_clock(args.clock)
+    run_id = args.run_id or new_run_id()
+    out = Path(args.out or f"runs/{scenario.name}-{run_id}")
+    print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    # A router may start after the world, and a TLS handshake on a loaded host can fail once.
+    conf.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
     try:
         with zenoh.open(conf) as session:
-            serve_world(scenario, session, args.run_id, Path(args.out), tracker_key=args.tracker)
+            serve_world(scenario, session, run_id, out, tracker_key=args.tracker)
     except WorldError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1

@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("POS_M", "HEADING_RAD"))
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
-    parser.add_argument("--mode", default="peer", choices=["peer", "client"])
+    parser.add_argument("--mode", default=None, choices=["peer", "client"], help="default: the config file's, else peer")
     parser.add_argument("--zenoh-config", default=None)
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     args = parser.parse_args(argv)
