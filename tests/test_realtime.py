@@ -1,0 +1,115 @@
+"""The realtime clock with real processes: convergence, config over Zenoh, the watchdog."""
+
+import json
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent.body import parse_line
+from tests.conftest import project_processes, shortened
+from tests.deploy_procs import end_all, log_tail, spawn
+from tools.launcher import free_port
+from world.scenario import scenario_to_toml
+
+ZFLOCK = shutil.which("zflock", path=str(Path(sys.executable).parent)) or "zflock"
+
+
+def test_realtime_paper_run_converges_and_records_timing(paper, tmp_path):
+    source = tmp_path / "paper5.toml"
+    source.write_text(scenario_to_toml(shortened(paper, 5.0)))  # clock = lockstep in the file
+    out = tmp_path / "run"
+    proc = subprocess.run([ZFLOCK, "run", str(source), "--clock", "realtime", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["clock"] == "realtime" and m["status"] == "ok"
+    series = np.load(out / "series.npz")
+    errors = np.abs(series["distance_errors"]).max(axis=1)
+    assert errors[-1] < 0.3 * errors[0], f"no convergence: {errors[0]:.4f} m -> {errors[-1]:.4f} m"
+    rt = m["realtime"]
+    assert (rt["control_hz"], rt["world_hz"], rt["watchdog_s"]) == (30.0, 100.0, 0.1)
+    assert rt["world"]["steps"] == m["ticks"] == 501
+    timing = np.load(out / "realtime.npz")
+    for i in range(1, 6):
+        a = rt["agents"][str(i)]
+        assert a["steps"] > 0 and a["stepped"] > 0 and a["report"]["steps"] == a["steps"]
+        assert a["neighbour_age_s"]["max"] is not None and a["command_age_s"]["max"] is not None
+        for key in ("step_cpu_us", "process_cpu_per_step_us", "max_rss_mb", "missed_deadlines"):
+            assert a["report"][key] >= 0
+        ages, ticks = timing[f"agent{i}_neighbour_age_s"], timing[f"agent{i}_sensing_tick"]
+        assert ages.shape == (a["steps"], len(paper.neighbours(i - 1))) and (ticks >= 0).sum() == a["stepped"]
+    cfg = json.loads((out / "agents" / "agent_1.json").read_text())
+    assert cfg["dt"] == 1 / 30  # the realtime agent's own control period
+
+
+def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_world_is_frozen(paper, tmp_path):
+    source = tmp_path / "s.toml"
+    source.write_text(scenario_to_toml(shortened(paper, 8.0)))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    logs, out = tmp_path / "logs", tmp_path / "run"
+    master, slave = os.openpty()
+    robot = os.ttyname(slave)
+    procs = []
+    try:
+        world = spawn(["-m", "world", "--scenario", str(source), "--clock", "realtime", "--out", str(out),
+                       "--run-id", "rwatch", "--listen", endpoint], logs, "world")
+        procs.append(world)
+        for i in range(1, 6):
+            body = ["--body", "diffdrive", "--serial", robot] if i == 1 else []
+            procs.append(spawn(["-m", "agent", "--id", str(i), "--connect", endpoint,
+                                "--listen", "tcp/127.0.0.1:0", *body], logs, f"agent_{i}"))
+        lines = _Lines(master)
+
+        def next_line(what):
+            line = lines.next(30.0)
+            assert line is not None, f"no {what} from the robot's driver: {log_tail(logs)}"
+            return line
+
+        while next_line("wheel speeds")[1] in (None, (0.0, 0.0)):
+            pass  # until the robot drives
+        os.kill(world.pid, signal.SIGSTOP)
+        try:
+            while next_line("stop")[1] is not None:
+                pass  # the last commands before the measurements went stale
+        finally:
+            os.kill(world.pid, signal.SIGCONT)
+        assert next_line("resumed wheel speeds")[1] is not None
+        assert world.wait(60) == 0, log_tail(logs)
+        assert [p.wait(30) for p in procs[1:]] == [0] * 5, log_tail(logs)
+    finally:
+        end_all(procs)
+        os.close(slave)
+        os.close(master)
+    m = json.loads((out / "metrics.json").read_text())
+    robot_agent = m["realtime"]["agents"]["1"]
+    assert robot_agent["halts"] >= 1
+    assert m["realtime"]["world"]["missed_deadlines"] >= 1  # frozen: it was late, and caught up
+    summary = json.loads((logs / "agent_1.out").read_text())
+    assert summary["stop"] == "end of run" and summary["keys_received"] == sorted(
+        [f"zflock/rwatch/sense/1"] + [f"zflock/rwatch/est/{j}" for j in range(2, 6)]
+    )
+    assert project_processes() == []
+
+
+class _Lines:
+    """Protocol lines the driver writes to the robot's end of the pty."""
+
+    def __init__(self, fd: int):
+        self.fd, self.buffer = fd, b""
+
+    def next(self, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self.buffer:
+            ready, _, _ = select.select([self.fd], [], [], max(0.0, deadline - time.monotonic()))
+            if not ready:
+                return None
+            self.buffer += os.read(self.fd, 4096)
+        line, self.buffer = self.buffer.split(b"\n", 1)
+        return parse_line(line + b"\n")
