@@ -1,0 +1,131 @@
+"""Hosts files, and a run over network namespaces joined by veth pairs and a bridge."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tests.conftest import project_processes
+from tests.deploy_procs import log_tail
+from tests.test_launcher import EXACT
+from tools.cli import app
+from tools.hosts import HostsError, launch_hosts, load_hosts
+from tools.launcher import launch_run
+from tools.netns import NetnsLab, netns_unavailable
+from world.scenario import load_scenario
+
+HOSTS = """
+port = 7447
+subnet = "10.77.0.0/24"
+
+[[hosts]]
+name = "base"
+address = "10.77.0.1"
+router = true
+world = true
+
+[[hosts]]
+name = "robot-a"
+address = "10.77.0.2"
+agents = [1, 2]
+mode = "peer"
+
+[[hosts]]
+name = "robot-b"
+address = "10.77.0.3"
+agents = [3, 4]
+
+[[hosts]]
+name = "robot-c"
+address = "10.77.0.4"
+agents = [5]
+mode = "peer"
+"""
+
+
+@pytest.fixture
+def hosts_file(tmp_path):
+    path = tmp_path / "hosts.toml"
+    path.write_text(HOSTS)
+    return path
+
+
+def test_hosts_file_is_validated_with_one_line(tmp_path, hosts_file):
+    plan = load_hosts(hosts_file)
+    assert plan.router_endpoint == "tcp/10.77.0.1:7447" and plan.world.name == "base"
+    plan.check_agents(5)
+    with pytest.raises(HostsError, match=r"hosts.agents: the scenario has agents 1..6, the hosts place \[1, 2, 3, 4, 5\]"):
+        plan.check_agents(6)
+    bad = tmp_path / "bad.toml"
+    for change, problem in [
+        (("router = true\n", ""), "hosts: exactly one host must have router = true, 0 do"),
+        (('"10.77.0.3"', '"10.77.0.2"'), "hosts: two hosts have the same address"),
+        (('mode = "peer"', 'mode = "mesh"'), "hosts[1].mode: 'mesh' is not one of client, peer"),
+        (("agents = [5]", "agents = [5]\ncolour = 1"), "hosts[3].colour: unknown key"),
+    ]:
+        bad.write_text(HOSTS.replace(*change, 1))
+        with pytest.raises(HostsError) as err:
+            load_hosts(bad)
+        assert str(err.value) == f"{bad}: {problem}"
+
+
+def test_print_gives_the_commands_for_real_machines(hosts_file):
+    result = CliRunner().invoke(app, ["run", "tests/short.toml", "--hosts", str(hosts_file), "--print"])
+    assert result.exit_code == 0, result.output
+    out = result.output
+    assert "zflock router --listen tcp/10.77.0.1:7447" in out
+    assert "zflock world tests/short.toml --seed 6" in out and "--mode client --connect tcp/10.77.0.1:7447" in out
+    assert "zflock agent --id 1 --run-id" in out and "--mode peer --connect tcp/10.77.0.1:7447 --listen tcp/10.77.0.2:0" in out
+    assert out.index("# on base") < out.index("# on robot-a")
+
+
+def namespaces() -> set[str]:
+    listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    return {line.split()[0] for line in listing.splitlines() if line.strip()}
+
+
+def test_lab_removes_everything_when_creation_fails_halfway(monkeypatch):
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    import tools.netns as netns
+
+    real_ip = netns._ip
+
+    def failing_ip(*args):
+        if "10.77.0.2/24" in args:
+            raise netns.NetnsError("injected failure")
+        real_ip(*args)
+
+    monkeypatch.setattr(netns, "_ip", failing_ip)
+    before = namespaces()
+    with pytest.raises(netns.NetnsError, match="injected"):
+        with NetnsLab([("a", "10.77.0.1"), ("b", "10.77.0.2")], "10.77.0.0/24"):
+            pass
+    assert namespaces() == before
+
+
+def test_run_over_four_namespace_hosts_equals_the_single_host_run(tmp_path, hosts_file):
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    scenario = load_scenario("tests/short.toml")
+    before = namespaces()
+    spread = launch_hosts(scenario, "tests/short.toml", tmp_path / "hosts", load_hosts(hosts_file))
+    assert namespaces() == before, "namespaces left behind"
+    assert spread.ok, spread.failure + log_tail(tmp_path / "hosts" / "logs")
+    single = launch_run(scenario, "tests/short.toml", tmp_path / "single")
+    assert single.ok, single.failure
+    a, b = np.load(tmp_path / "hosts" / "series.npz"), np.load(tmp_path / "single" / "series.npz")
+    for key in EXACT:
+        assert np.array_equal(a[key], b[key]), f"{key} differs"
+    m = spread.metrics
+    assert {p["role"] for p in m["processes"]} == {"launcher", "router", "world"} | {f"agent {i}" for i in range(1, 6)}
+    run_id = m["run_id"]
+    for i in range(1, 6):  # agents knew only their id: the config came from the world
+        summary = json.loads((tmp_path / "hosts" / "logs" / f"agent_{i}.out").read_text())
+        wanted = {f"zflock/{run_id}/sense/{i}"} | {f"zflock/{run_id}/est/{j + 1}" for j in scenario.neighbours(i - 1)}
+        assert set(summary["keys_received"]) == wanted and summary["stop"] == "end of run"
+    assert project_processes() == []
