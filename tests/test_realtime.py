@@ -51,7 +51,7 @@ def test_realtime_paper_run_converges_and_records_timing(paper, tmp_path):
 
 def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_world_is_frozen(paper, tmp_path):
     source = tmp_path / "s.toml"
-    source.write_text(scenario_to_toml(shortened(paper, 8.0)))
+    source.write_text(scenario_to_toml(shortened(paper, 5.0)))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     logs, out = tmp_path / "logs", tmp_path / "run"
     master, slave = os.openpty()
@@ -93,7 +93,7 @@ def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_worl
     assert m["realtime"]["world"]["missed_deadlines"] >= 1  # frozen: it was late, and caught up
     summary = json.loads((logs / "agent_1.out").read_text())
     assert summary["stop"] == "end of run" and summary["keys_received"] == sorted(
-        [f"zflock/rwatch/sense/1"] + [f"zflock/rwatch/est/{j}" for j in range(2, 6)]
+        ["zflock/rwatch/sense/1"] + [f"zflock/rwatch/est/{j}" for j in range(2, 6)]
     )
     assert project_processes() == []
 

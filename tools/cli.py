@@ -126,6 +126,9 @@ def run(
             raise typer.Exit(2)
     folder = _out(out, s)
     if hosts is not None:
+        if tracker:
+            typer.echo("error: --tracker runs on this host only (not with --hosts)", err=True)
+            raise typer.Exit(2)
         _run_on_hosts(s, scenario, folder, hosts, print_only)
         return
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
