@@ -74,6 +74,7 @@ def launch_run(
     *,
     run_id: str | None = None,
     on_status: Callable[[dict], None] | None = None,
+    port: int | None = None,
     python: str = sys.executable,
     tracker: bool = False,
 ) -> RunResult:
@@ -81,7 +82,9 @@ def launch_run(
 
     ``scenario_source`` is what the world process loads (a built-in name or a path); the
     world applies ``scenario.seed`` and ``scenario.clock`` to it. ``tracker`` runs the world
-    in tracker mode, fed by the pose-feed simulator (realtime clock).
+    in tracker mode, fed by the pose-feed simulator (realtime clock). ``port`` is the
+    world's TCP port on 127.0.0.1 (default: a free one). ``on_status`` gets each STATUS body
+    of the world plus ``processes`` (role -> state, see :func:`process_health`).
     """
     if tracker:
         scenario = scenario.with_clock("realtime")
@@ -90,7 +93,7 @@ def launch_run(
     (out / "agents").mkdir(exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    port = free_port()
+    port = port or free_port()
     world_ep = f"tcp/127.0.0.1:{port}"
     me = str(os.getpid())
     start = time.perf_counter()
@@ -150,7 +153,7 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
             if kind is Kind.STATUS and on_status is not None:
-                on_status(body)
+                on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
             pass
         for child in children:
@@ -165,6 +168,11 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
                 late = [c.role for c in children if c.popen.poll() is None and c not in servers]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
+
+
+def process_health(children: list[Child]) -> dict[str, str]:
+    """Role -> ``running`` or ``exited N`` for every child of the run."""
+    return {c.role: "running" if c.popen.poll() is None else f"exited {c.popen.returncode}" for c in children}
 
 
 def _end_all(children: list[Child]) -> None:
@@ -191,10 +199,23 @@ def _signal_group(popen: subprocess.Popen, sig: int) -> None:
 def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float) -> RunResult:
     path = out / "metrics.json"
     metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
-    pids = {c.role: c for c in children}
+    cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p}
+    summaries = _agent_summaries(out, children)
+    cpu.update({role: s["cpu_s"] for role, s in summaries.items()})
+    rejected = {"world": metrics.get("rejected_messages", {})} | {role: s["rejected"] for role, s in summaries.items()}
+    total: dict[str, int] = {}
+    for counts in rejected.values():
+        for reason, count in counts.items():
+            total[reason] = total.get(reason, 0) + count
+    metrics["rejected_messages"] = rejected | {"total": total}
+    cpu["launcher"] = time.process_time()
     metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
-        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in pids.values()
+        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in children
     ]
+    for p in metrics["processes"]:
+        if p["role"] in cpu:
+            p["cpu_s"] = cpu[p["role"]]
+            p["cpu_share_of_wall"] = cpu[p["role"]] / wall
     metrics["wall_s"] = wall
     metrics["speedup_over_realtime"] = scenario.duration / wall
     metrics["clock"] = scenario.clock
@@ -203,3 +224,15 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
         metrics["failure"] = failure
     path.write_text(json.dumps(metrics, indent=1))
     return RunResult(ok=not failure, out=out, metrics=metrics, failure=failure, children=children)
+
+
+def _agent_summaries(out: Path, children: list[Child]) -> dict[str, dict]:
+    """The final summary line of every agent that finished (CPU time, rejected messages)."""
+    found = {}
+    for c in children:
+        if c.role.startswith("agent "):
+            try:
+                found[c.role] = json.loads((out / "logs" / f"{c.role.replace(' ', '_')}.out").read_text())
+            except (OSError, ValueError):
+                continue
+    return found

@@ -132,7 +132,10 @@ def run_world(
                     continue
                 kind, sender, msg_tick, body = msg
                 if kind is Kind.COMMAND and msg_tick == tick:
-                    commands[sender] = body
+                    if sender in commands:
+                        rejected["duplicate"] += 1  # the first copy of a tick wins
+                    else:
+                        commands[sender] = body
             ordered = [commands[i] for i in agent_ids]
             commands = {}
             inputs = world.inputs_of(ordered)
@@ -164,7 +167,7 @@ def run_world(
         "ticks_per_s": scenario.ticks / loop_s,
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
-        "processes": [{"role": "world", "pid": os.getpid()}]
+        "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }
     return write_results(out, scenario, recorder, extra)

@@ -286,7 +286,7 @@ def run_realtime_world(
         "observer_chatter_floor_mps": scenario.gains.alpha[0] / rates.control_hz,
         "rejected_messages": rejected,
         "realtime": section,
-        "processes": [{"role": "world", "pid": os.getpid()}]
+        "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": box.ready[i]} for i in agent_ids],
     }
     return write_results(out, world_scenario, recorder, extra)
