@@ -192,23 +192,28 @@ def run_realtime_agent(
     # --- readiness: as lockstep, but the run starts with the first measurement ------------
     hello, ready = codec.hello(me), codec.ready(me, os.getpid())
     deadline = time.monotonic() + ready_timeout_s
-    with box.changed:
-        while not box.started:
+    while True:
+        with box.changed:
+            if box.started:
+                break
             if report.stop_reason:
                 return report
             if box.failure:
                 raise AgentError(box.failure)
-            now = time.monotonic()
-            if now >= deadline:
+            if time.monotonic() >= deadline:
                 missing = sorted(set(neighbours) - box.heard)
                 raise AgentError(
                     f"agent {me}: not ready after {ready_timeout_s:g} s "
                     f"(world heard: {box.probed}, neighbours not heard: {missing})"
                 )
-            send_estimate(hello)
-            if box.probed and box.heard.issuperset(neighbours):
-                send_command(ready)
-            box.changed.wait(retry_s)
+            heard_all = box.probed and box.heard.issuperset(neighbours)
+        # Sent without the lock: a blocking put must not hold up the receiving callbacks.
+        send_estimate(hello)
+        if heard_all:
+            send_command(ready)
+        with box.changed:
+            if not (box.started or report.stop_reason or box.failure):
+                box.changed.wait(retry_s)
 
     first, _ = body.newest()
     state = initial_state(cfg, first)

@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,6 +54,9 @@ def hosts_file(tmp_path):
 
 
 def test_hosts_file_is_validated_with_one_line(tmp_path, hosts_file):
+    example = load_hosts(Path(__file__).resolve().parent.parent / "deploy" / "hosts-example.toml")
+    example.check_agents(5)
+    assert example.hosts == load_hosts(hosts_file).hosts
     plan = load_hosts(hosts_file)
     assert plan.router_endpoint == "tcp/10.77.0.1:7447" and plan.world.name == "base"
     plan.check_agents(5)

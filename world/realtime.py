@@ -203,17 +203,19 @@ def run_realtime_world(
     try:
         probe = codec.probe()
         deadline = time.monotonic() + ready_timeout_s
-        with box.changed:
-            while len(box.ready) < n:
+        while True:
+            with box.changed:
                 if box.failure:
                     raise WorldError(box.failure)
+                waiting = [i for i in agent_ids if i not in box.ready]
+                if not waiting:
+                    break
                 if time.monotonic() >= deadline:
-                    missing = [i for i in agent_ids if i not in box.ready]
-                    raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {missing} never reported READY")
-                for i in agent_ids:
-                    if i not in box.ready:
-                        send_sense[i](probe)
-                box.changed.wait(retry_s)
+                    raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {waiting} never reported READY")
+            for i in waiting:  # without the lock: a blocking put must not hold up the callbacks
+                send_sense[i](probe)
+            with box.changed:
+                box.changed.wait_for(lambda: len(box.ready) == n or box.failure, retry_s)
         ready_s = time.perf_counter() - start
 
         loop_start = time.monotonic()

@@ -103,9 +103,8 @@ def run_pose_feed(
     key: str = POSE_FEED_KEY,
     rate_hz: float = 120.0,
     noise_std: tuple[float, float] = (0.0, 0.0),
-    stop: threading.Event | None = None,
-) -> int:
-    """Simulate the robots of ``scenario`` and publish their poses until ``stop`` is set.
+) -> None:
+    """Simulate the robots of ``scenario`` and publish their poses until the process is ended.
 
     Parameters
     ----------
@@ -113,10 +112,7 @@ def run_pose_feed(
         Integration and publishing rate, Hz (120 Hz, a common motion-capture rate).
     noise_std : (position m, heading rad)
         Gaussian tracking noise added to the published poses (not to the simulated ones).
-
-    Returns the number of frames published.
     """
-    stop = stop or threading.Event()
     keys, codec = Keys(run_id), Codec(run_id, 1)
     n, dt = scenario.n, 1.0 / rate_hz
     hold = CommandHold(placeholder_commands(scenario), scenario.realtime.watchdog_s)
@@ -140,7 +136,8 @@ def run_pose_feed(
     ids = tuple(range(1, n + 1))
     start = time.monotonic()
     seq = 0
-    while not stop.wait(max(0.0, start + seq * dt - time.monotonic())):
+    while True:
+        time.sleep(max(0.0, start + seq * dt - time.monotonic()))  # pacing on absolute deadlines
         measured = poses.copy()
         if noise_std[0] > 0 or noise_std[1] > 0:
             measured[:, :2] += noise_std[0] * rng.standard_normal((n, 2))
@@ -149,7 +146,6 @@ def run_pose_feed(
         _, raw, _ = hold.snapshot(time.monotonic())
         poses = unicycle_step(poses, clamp_inputs(raw, scenario.v_max, scenario.w_max), dt)
         seq += 1
-    return seq
 
 
 def main(argv: list[str] | None = None) -> int:
