@@ -16,6 +16,7 @@ from agent.body import parse_line
 from tests.conftest import project_processes, shortened
 from tests.deploy_procs import end_all, log_tail, spawn
 from tools.launcher import free_port
+from tools.report import load_run, write_report
 from world.scenario import scenario_to_toml
 
 ZFLOCK = shutil.which("zflock", path=str(Path(sys.executable).parent)) or "zflock"
@@ -47,6 +48,8 @@ def test_realtime_paper_run_converges_and_records_timing(paper, tmp_path):
         assert ages.shape == (a["steps"], len(paper.neighbours(i - 1))) and (ticks >= 0).sum() == a["stepped"]
     cfg = json.loads((out / "agents" / "agent_1.json").read_text())
     assert cfg["dt"] == 1 / 30  # the realtime agent's own control period
+    report = write_report(load_run(out))
+    assert out / "realtime.png" in report.written
 
 
 def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_world_is_frozen(paper, tmp_path):

@@ -15,9 +15,9 @@ Figures, written into the run folder:
     e_ij(t) per edge, theta~_i(t) and ||v^_i - v0|| per agent on one time axis: the paper's
     Fig. 3.
 ``faults.png``, ``realtime.png``
-    Per-link deliveries and message ages, loop jitter and missed deadlines. Runs carry no
-    such data yet (fault injection and the realtime clock do not record it), so these are
-    reported as skipped with the reason.
+    Per-link deliveries and message ages; loop periods, missed deadlines and neighbour
+    message ages of a realtime run (tools/realtime_plot.py, from ``realtime.npz``). Runs
+    without such data report the figure as skipped with the reason.
 
 matplotlib (the ``plots`` extra) is imported only when a figure is drawn.
 """
@@ -351,7 +351,12 @@ def write_report(run: Run, animate: bool = False) -> Report:
     report.written.append(plot_paths(run, run.folder / "paths.png"))
     report.written.append(plot_errors(run, run.folder / "errors.png"))
     report.skipped.append(("faults.png", _faults_skip(run)))
-    report.skipped.append(("realtime.png", _realtime_skip(run)))
+    if (run.folder / "realtime.npz").exists() and "realtime" in run.metrics:
+        from tools.realtime_plot import plot_realtime
+
+        report.written.append(plot_realtime(run, run.folder / "realtime.png"))
+    else:
+        report.skipped.append(("realtime.png", _realtime_skip(run)))
     if animate:
         movie, reason = write_animation(run)
         if movie is None:

@@ -1,0 +1,62 @@
+"""``realtime.png``: a realtime run's loop timing, drawn from its ``realtime.npz``.
+
+Three panels: each agent's loop period over wall time (nominal period and missed deadlines
+marked), the world's period over the same axis (late steps marked), and the distribution of
+the ages of every neighbour message each agent used.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tools.report import Run, _style, agent_colors, pyplot
+
+
+def plot_realtime(run: Run, path: Path) -> Path:
+    """Draw ``run``'s loop timing (``realtime.npz`` in its folder) into ``path``."""
+    plt = pyplot()
+    rt = run.metrics["realtime"]
+    control_dt, world_dt = 1.0 / rt["control_hz"], 1.0 / rt["world_hz"]
+    with np.load(run.folder / "realtime.npz") as data:
+        timing = {k: data[k] for k in data.files}
+    colors = agent_colors(run.n)
+    with plt.rc_context(_style()):
+        fig = plt.figure(figsize=(7.0, 6.5), constrained_layout=True)
+        ax_p = fig.add_subplot(3, 1, 1)
+        ax_w = fig.add_subplot(3, 1, 2, sharex=ax_p)
+        ax_a = fig.add_subplot(3, 1, 3)
+        bins = None
+        for i in range(1, run.n + 1):
+            period = timing[f"agent{i}_period_s"]
+            t = np.cumsum(period)  # wall time since the agent's first step, s
+            c = colors[i - 1]
+            ax_p.plot(t[1:], 1e3 * period[1:], color=c, lw=0.6, label=run.agent_label(i))
+            late = timing[f"agent{i}_late_s"] > control_dt
+            ax_p.plot(t[late], 1e3 * period[late], "x", color=c, ms=4)
+            used = timing[f"agent{i}_sensing_tick"] >= 0
+            ages = 1e3 * timing[f"agent{i}_neighbour_age_s"][used].ravel()
+            if ages.size:
+                if bins is None:  # one bin per world tick, centred on the tick
+                    step = 1e3 * world_dt
+                    bins = np.arange(ages.min() - step / 2, max(ages.max(), 0) + step, step)
+                ax_a.hist(ages, bins=bins, histtype="step", color=c, density=True)
+        ax_p.axhline(1e3 * control_dt, color="k", ls="--", lw=0.7, label="nominal")
+        ax_p.set_ylabel("agent period [ms]")
+        ax_p.set_title(f"{run.title}: realtime loops ({rt['control_hz']:g} Hz agents, x = missed deadline)")
+        ax_p.legend(ncol=3, loc="upper right")
+        world = timing["world_period_s"]
+        tw = np.arange(world.size) * world_dt
+        ax_w.plot(tw[1:], 1e3 * world[1:], color="0.3", lw=0.6)
+        late = timing["world_late_s"] > world_dt
+        ax_w.plot(tw[late], 1e3 * world[late], "x", color="C3", ms=4, label="late step")
+        ax_w.axhline(1e3 * world_dt, color="k", ls="--", lw=0.7, label="nominal")
+        ax_w.set_ylabel(f"world period [ms]\n({rt['world_hz']:g} Hz)")
+        ax_w.set_xlabel("wall time since start [s]")
+        ax_w.legend(loc="upper right")
+        ax_a.set_xlabel("age of a neighbour message when used [ms] (world ticks)")
+        ax_a.set_ylabel("density")
+        fig.savefig(path)
+        plt.close(fig)
+    return path
