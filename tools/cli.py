@@ -60,6 +60,8 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
     table.add_row("gamma0 = sup|dv0/dt|", f"{s.gamma0:.6g} m/s^2 vs alpha = {s.gains.alpha[0]:g}: alpha > gamma0 {cond}")
     table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
     table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
+    r = s.realtime
+    table.add_row("realtime rates", f"agents {r.control_hz:g} Hz, world {r.world_hz:g} Hz, watchdog {r.watchdog_s:g} s")
     console.print(table)
     console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
 
