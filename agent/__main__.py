@@ -15,7 +15,7 @@ import zenoh
 
 from agent.body import ROBOTS, DiffDriveBody, DiffDriveDriver, DiffDriveGeometry, SerialLine, SimBody
 from agent.config import AgentConfig
-from agent.lifecycle import die_with_parent, end_on_signals
+from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
@@ -89,11 +89,13 @@ def main(argv: list[str] | None = None) -> int:
                     if args.body != "sim":
                         raise ValueError("a robot body runs only under the realtime clock")
                     report = run_agent(cfg, transport)
+                    lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
                     summary = {"ticks": report.ticks}
                 else:
-                    body = _body(args)
+                    body, lockstep_cpu = _body(args), None
                     report = run_realtime_agent(cfg, transport, body, watchdog_s=watchdog_s or 0.1)
                     summary = {"steps": report.steps, "realtime": report.totals}
+                usage = process_usage()
     except (AgentError, FetchError) as exc:
         print(str(exc), file=sys.stderr)
         return 1
@@ -111,8 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         **summary,
         "stop": report.stop_reason,
         "keys_received": sorted(report.keys_received),
+        "references_received": report.references_received,
         "rejected": dict(report.rejected),
         "cpu_s": time.process_time(),
+        "usage": usage,  # peak RSS and CPU so far, read while this agent is still alive
+        "lockstep_cpu_s": lockstep_cpu,
     }
     print(json.dumps(summary), flush=True)
     return 0 if report.stop_reason == "end of run" else 1

@@ -6,6 +6,7 @@ import ctypes
 import os
 import signal
 import sys
+import time
 
 PR_SET_PDEATHSIG = 1
 
@@ -32,3 +33,32 @@ def die_with_parent(parent_pid: int | None) -> None:
         return
     if os.getppid() != parent_pid:  # the launcher died before prctl took effect
         raise SystemExit(1)
+
+
+def process_usage() -> dict:
+    """This process's resource use so far: peak and current resident memory (kB, from
+    /proc/self/status; None where there is no procfs) and CPU seconds of all its threads
+    (``cpu_s``) and of the calling thread alone (``thread_cpu_s``)."""
+    fields = {"VmHWM": "vm_hwm_kb", "VmRSS": "vm_rss_kb"}
+    memory = dict.fromkeys(fields.values())
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                name, _, value = line.partition(":")
+                if name in fields:
+                    memory[fields[name]] = int(value.split()[0])
+    except (OSError, ValueError):
+        pass
+    process, thread = cpu_times()
+    return {**memory, "cpu_s": process, "thread_cpu_s": thread}
+
+
+def cpu_times() -> tuple[float, float]:
+    """(CPU seconds of all this process's threads, of the calling thread)."""
+    return time.process_time(), time.thread_time()
+
+
+def cpu_since(start: tuple[float, float]) -> dict:
+    """CPU used since ``start`` (from :func:`cpu_times` on the same thread), seconds."""
+    process, thread = cpu_times()
+    return {"process": process - start[0], "main_thread": thread - start[1]}

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.config import AgentConfig
+from agent.lifecycle import cpu_times
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
@@ -35,11 +36,16 @@ class _Silence(Exception):
 
 @dataclass
 class AgentReport:
+    """What the agent saw; ``references_received`` counts sensing messages that carried
+    reference signals (v0, or the target's), which only pinned agents may get."""
+
     agent_id: int
     ticks: int = 0
     stop_reason: str = ""
     keys_received: set[str] = field(default_factory=set)
+    references_received: int = 0
     rejected: Counter = field(default_factory=Counter)
+    lockstep_cpu_start: tuple[float, float] | None = None  # cpu_times() when tick 0 began
 
 
 def run_agent(
@@ -110,6 +116,8 @@ def run_agent(
             return None
         if kind is Kind.STOP:
             report.stop_reason = body
+        elif kind is Kind.SENSE and (body.references is not None or body.reference_rate is not None):
+            report.references_received += 1
         return source, kind, tick, body
 
     # --- readiness ------------------------------------------------------------------
@@ -155,6 +163,7 @@ def run_agent(
             send_command(ready)
 
     # --- lockstep -------------------------------------------------------------------
+    report.lockstep_cpu_start = cpu_times()
     state = initial_state(cfg, first)
     send_estimate(codec.estimate(outgoing_estimate(cfg, state, 0)))
     sensing = first

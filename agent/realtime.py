@@ -77,6 +77,7 @@ class RealtimeReport:
     steps: int = 0
     stop_reason: str = ""
     keys_received: set[str] = field(default_factory=set)
+    references_received: int = 0  # measurements that carried reference signals (v0, target)
     rejected: Counter = field(default_factory=Counter)
     totals: dict = field(default_factory=dict)
 
@@ -104,6 +105,7 @@ class _Mailbox:
             # Only what the waiting loop acts on wakes it: not every measurement of the run.
             if kind is Kind.SENSE:
                 self.body.sensed(body, time.monotonic())
+                self.report.references_received += body.references is not None
                 if not self.started:
                     self.started = True
                     self.changed.notify_all()

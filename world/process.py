@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.lifecycle import cpu_since, cpu_times
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -43,10 +44,11 @@ def run_world(
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
     status_every_s: float = 0.25,
+    departure_timeout_s: float = 10.0,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``)."""
     keys = Keys(run_id)
-    codec = Codec(run_id, 1)
+    codec = Codec(run_id, scenario.n_estimates)
     n = scenario.n
     if out is not None:
         scenario = prepare_run_folder(out, scenario, run_id, scenario.clock)
@@ -77,6 +79,7 @@ def run_world(
             if is_alive:
                 alive.add(agent)
             elif agent in alive:
+                alive.discard(agent)
                 raise WorldError(f"agent {agent} disappeared (liveliness token dropped)")
             return None
         try:
@@ -117,6 +120,7 @@ def run_world(
 
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
+        loop_cpu_start = cpu_times()
         last_status = loop_start
         commands: dict[int, object] = {}
         for tick in range(scenario.ticks):
@@ -146,6 +150,7 @@ def run_world(
                 send_status(codec.status(tick, _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))))
                 last_status = now
         loop_s = time.perf_counter() - loop_start
+        loop_cpu = cpu_since(loop_cpu_start)
     except WorldError as exc:
         failure = str(exc)
     finally:
@@ -153,6 +158,8 @@ def run_world(
         for i in agent_ids:
             send_sense[i](codec.stop(tick, reason))
         recorder.close()
+
+    _await_departures(inbox, alive, departure_timeout_s)
 
     if failure is not None:
         if recorder.count > 0:
@@ -165,6 +172,7 @@ def run_world(
         "ready_s": ready_s,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
+        "loop_cpu_s": loop_cpu,
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
         "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
@@ -173,10 +181,31 @@ def run_world(
     return write_results(out, scenario, recorder, extra)
 
 
+def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: float) -> None:
+    """Return once every agent that announced itself has left (its liveliness token is
+    gone; agents leave on STOP), or after ``timeout_s``.
+
+    The world leaves last: an agent that sees the world's token drop treats it as the world
+    dying, and over Zenoh that drop can overtake the STOP sent just before it."""
+    deadline = time.monotonic() + timeout_s
+    while alive:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return
+        try:
+            source, payload = inbox.get(timeout=remaining)
+        except queue.Empty:
+            return
+        if source == TOKEN:
+            key, is_alive = payload
+            (alive.add if is_alive else alive.discard)(int(key.rsplit("/", 1)[1]))
+
+
 def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
     d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
-    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
-    return {
+    # observer 0 is a velocity in both laws (v0, v_T)
+    obs = recorder.estimate_errors(slice(tick, tick + 1))[0, :, 0, :]
+    status = {
         "tick": tick,
         "ticks": ticks,
         "t": float(recorder.t[tick]),
@@ -185,3 +214,6 @@ def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
         "max_heading_error_rad": float(np.abs(recorder.heading_errors[tick]).max()),
         "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
     }
+    if recorder.target is not None:
+        status["target_error_m"] = float(np.hypot(*recorder.references[tick, 1]))
+    return status

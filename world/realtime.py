@@ -109,6 +109,7 @@ class _Inbox:
         self.rejected: Counter = Counter()
         self.alive: set[int] = set()
         self.failure = ""
+        self.over = False  # after STOP, agents leaving is the end of the run, not a failure
 
     def on_command(self, agent: int):
         def deliver(key: str, payload: bytes) -> None:
@@ -143,9 +144,19 @@ class _Inbox:
         with self.changed:
             if alive:
                 self.alive.add(agent)
-            elif agent in self.alive and not self.failure:
-                self.failure = f"agent {agent} disappeared (liveliness token dropped)"
+            elif agent in self.alive:
+                self.alive.discard(agent)
+                if not (self.over or self.failure):
+                    self.failure = f"agent {agent} disappeared (liveliness token dropped)"
                 self.changed.notify_all()
+
+    def await_departures(self, timeout_s: float) -> None:
+        """Return once every agent that announced itself has left, or after ``timeout_s``.
+
+        The world leaves last: an agent that sees the world's token drop takes it for the
+        world dying, and over Zenoh that drop can overtake the STOP sent just before it."""
+        with self.changed:
+            self.changed.wait_for(lambda: not self.alive, timeout_s)
 
 
 def run_realtime_world(
@@ -158,6 +169,7 @@ def run_realtime_world(
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
     report_timeout_s: float = 3.0,
+    departure_timeout_s: float = 10.0,
     status_every_s: float = 0.25,
 ) -> dict:
     """Run the realtime world of ``scenario`` for ``scenario.duration`` wall seconds.
@@ -254,19 +266,22 @@ def run_realtime_world(
         failure = str(exc)
     finally:
         reason = failure or "end of run"
+        with box.changed:
+            box.over = True
         for i in agent_ids:
             send_sense[i](codec.stop(tick, reason))
         recorder.close()
 
     if failure is not None:
+        box.await_departures(departure_timeout_s)
         if recorder.count > 0:
             write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
         raise WorldError(failure)
 
-    deadline = time.monotonic() + report_timeout_s
     with box.changed:
-        while len(box.reports) < n and time.monotonic() < deadline:
-            box.changed.wait(deadline - time.monotonic())
+        box.changed.wait_for(lambda: len(box.reports) == n, report_timeout_s)
+    box.await_departures(departure_timeout_s)
+    with box.changed:
         timings = {i: list(box.timings[i]) for i in agent_ids}
         reports = dict(box.reports)
         rejected = dict(box.rejected)
