@@ -116,3 +116,17 @@ class _Lines:
             self.buffer += os.read(self.fd, 4096)
         line, self.buffer = self.buffer.split(b"\n", 1)
         return parse_line(line + b"\n")
+
+
+def test_target_interception_runs_under_the_realtime_clock(tmp_path):
+    from tools.launcher import launch_run
+    from world.scenario import load_scenario
+
+    scenario = shortened(load_scenario("paper-target"), 4.0).with_clock("realtime")
+    source = tmp_path / "target.toml"
+    source.write_text(scenario_to_toml(scenario))
+    result = launch_run(scenario, str(source), tmp_path / "run")
+    assert result.ok, result.failure + log_tail(tmp_path / "run" / "logs")
+    assert result.metrics["rejected_messages"]["total"] == {}  # two observers on every message
+    errors = np.abs(np.load(tmp_path / "run" / "series.npz")["distance_errors"]).max(axis=1)
+    assert errors[-1] < 0.3 * errors[0], f"no convergence: {errors[0]:.4f} m -> {errors[-1]:.4f} m"

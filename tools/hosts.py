@@ -241,7 +241,7 @@ def launch_hosts(
                                 spawn(lab.exec_prefix(h.name), role, args)
                     world = next(c for c in children if c.role == "world")
                     # The launcher is outside every namespace: no status stream, exits only.
-                    failure = _supervise(children, world, queue.SimpleQueue(), Codec(run_id, 1), None, [router])
+                    failure = _supervise(children, world, queue.SimpleQueue(), Codec(run_id, scenario.n_estimates), None, [router])
             except KeyboardInterrupt:
                 failure = "interrupted (Ctrl-C): every process of the run was ended"
             finally:

@@ -32,8 +32,8 @@ from agent.transport import Transport
 from agent.wire import Codec, Command, Keys, Kind, Timing, WireError
 from world.kinematics import clamp_inputs
 from world.model import WorldModel
-from world.process import WorldError
-from world.record import Recorder, edge_distance_errors, prepare_run_folder, write_results
+from world.process import WorldError, _status
+from world.record import Recorder, prepare_run_folder, write_results
 from world.scenario import Scenario
 
 
@@ -183,7 +183,7 @@ def run_realtime_world(
     """
     rates = scenario.realtime
     keys = Keys(run_id)
-    codec = Codec(run_id, 1)
+    codec = Codec(run_id, scenario.n_estimates)
     n = scenario.n
     agent_ids = range(1, n + 1)
     if tracker is not None:
@@ -256,8 +256,9 @@ def run_realtime_world(
             inputs = clamp_inputs(raw, world_scenario.v_max, world_scenario.w_max)
             command_age[tick] = [tick - c.tick if c.tick >= 0 else -1 for c in commands]
             recorder.record(tick, commands, inputs)
-            if tracker is None:
-                world.advance(inputs)
+            # In tracker mode the integrated poses are only a prediction, replaced by the
+            # next tracked ones; advancing still moves a simulated target as in simulation.
+            world.advance(inputs)
             if now - last_status >= status_every_s:
                 send_status(codec.status(tick, _status(recorder, tick, ticks, (tick + 1) / (now - loop_start + dt))))
                 last_status = now
@@ -394,17 +395,3 @@ def realtime_section(
             name = "neighbour_age_s" if f == "neighbour_age_ticks" else f
             arrays[f"agent{i}_{name}"] = cat[f] * world_dt if f == "neighbour_age_ticks" else cat[f]
     return section, arrays
-
-
-def _status(recorder: Recorder, tick: int, ticks: int, rate: float) -> dict:
-    d = edge_distance_errors(recorder.world.scenario, recorder.poses[tick])
-    obs = recorder.estimates[tick, :, 0, :] - recorder.references[tick, 0, :]
-    return {
-        "tick": tick,
-        "ticks": ticks,
-        "t": float(recorder.t[tick]),
-        "ticks_per_s": rate,
-        "max_distance_error_m": float(np.abs(d).max()),
-        "max_heading_error_rad": float(np.nanmax(np.abs(recorder.heading_errors[tick]), initial=0.0)),
-        "max_observer_error_mps": float(np.linalg.norm(obs, axis=-1).max()),
-    }

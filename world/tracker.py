@@ -113,7 +113,7 @@ def run_pose_feed(
     noise_std : (position m, heading rad)
         Gaussian tracking noise added to the published poses (not to the simulated ones).
     """
-    keys, codec = Keys(run_id), Codec(run_id, 1)
+    keys, codec = Keys(run_id), Codec(run_id, scenario.n_estimates)
     n, dt = scenario.n, 1.0 / rate_hz
     hold = CommandHold(placeholder_commands(scenario), scenario.realtime.watchdog_s)
 
