@@ -67,11 +67,12 @@ def test_a_run_under_tls_and_acl_equals_the_reference(secure_router, tmp_path):
     logs = tmp_path / "logs"
     procs = []
     try:
-        procs.append(spawn(["-m", "world", "--scenario", "tests/short.toml", "--out", str(tmp_path / "run"),
+        # The commands a user types on each machine: zflock world / zflock agent --id.
+        procs.append(spawn(["-m", "tools.cli", "world", "tests/short.toml", "--out", str(tmp_path / "run"),
                             "--run-id", "rtls", "--connect", endpoint, "--zenoh-config", str(files["world"])],
                            logs, "world"))
         for i in range(1, 6):
-            procs.append(spawn(["-m", "agent", "--id", str(i), "--connect", endpoint,
+            procs.append(spawn(["-m", "tools.cli", "agent", "--id", str(i), "--connect", endpoint,
                                 "--zenoh-config", str(files[f"agent-{i}"])], logs, f"agent_{i}"))
         assert [p.wait(120) for p in procs] == [0] * 6, log_tail(logs)
     finally:

@@ -11,9 +11,10 @@ In tracker mode (:class:`world.tracker.PoseTracker`) the poses come from a pose 
 of integration; the measurements are the same function of the poses. A robot whose tracked
 pose is older than the watchdog bound gets no measurement, so its agent halts it.
 
-Readiness is proven as in lockstep (PROBE until every agent is READY). Agents send one
-TIMING per control step and a REPORT after STOP; metrics.json gets a ``realtime`` section and
-the run folder a ``realtime.npz`` with every step's timing.
+Readiness is proven as in lockstep (PROBE until every agent is READY). Agents send the
+timing of every control step (TIMING, in batches) and a REPORT after STOP; metrics.json gets
+a ``realtime`` section and the run folder a ``realtime.npz`` with every step's timing. The
+world leaves last (after the agents' REPORTs and departures).
 """
 
 from __future__ import annotations
