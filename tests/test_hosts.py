@@ -1,6 +1,7 @@
 """Hosts files, and a run over network namespaces joined by veth pairs and a bridge."""
 
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -86,8 +87,10 @@ def test_print_gives_the_commands_for_real_machines(hosts_file):
 
 
 def namespaces() -> set[str]:
+    """The labs' namespaces that exist now (other programs' namespaces are not counted)."""
     listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    return {line.split()[0] for line in listing.splitlines() if line.strip()}
+    names = {line.split()[0] for line in listing.splitlines() if line.strip()}
+    return {name for name in names if re.fullmatch(r"zf[0-9a-f]{6}-(sw|\d+)", name)}
 
 
 def test_lab_removes_everything_when_creation_fails_halfway(monkeypatch):
@@ -133,3 +136,14 @@ def test_run_over_four_namespace_hosts_equals_the_single_host_run(tmp_path, host
         wanted = {f"zflock/{run_id}/sense/{i}"} | {f"zflock/{run_id}/est/{j + 1}" for j in scenario.neighbours(i - 1)}
         assert set(summary["keys_received"]) == wanted and summary["stop"] == "end of run"
     assert project_processes() == []
+
+
+def test_run_options_are_checked_before_anything_starts(tmp_path, hosts_file):
+    runner = CliRunner()
+    result = runner.invoke(app, ["run", "tests/short.toml", "--clock", "sundial", "--out", str(tmp_path / "a")])
+    assert result.exit_code == 2 and "clock: 'sundial' is not one of lockstep, realtime" in result.output
+    result = runner.invoke(app, ["run", "tests/short.toml", "--tracker", "--hosts", str(hosts_file)])
+    assert result.exit_code == 2 and "--tracker runs on this host only" in result.output
+    result = runner.invoke(app, ["run", "paper-target", "--hosts", str(hosts_file), "--print"])
+    assert result.exit_code == 2 and "the scenario has agents 1..6" in result.output
+    assert not (tmp_path / "a").exists()
