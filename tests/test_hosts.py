@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from tools.cli import app
 from tools.hosts import HostsError, launch_hosts, load_hosts
 from tools.launcher import launch_run
 from tools.netns import NetnsLab, netns_unavailable
+from tools.secure import write_secure_setup
 from world.scenario import load_scenario
 
 HOSTS = """
@@ -86,6 +88,23 @@ def test_print_gives_the_commands_for_real_machines(hosts_file):
     assert out.index("# on base") < out.index("# on robot-a")
 
 
+def test_tls_hosts_use_each_process_s_certificate_and_refuse_peers(tmp_path, hosts_file):
+    (tmp_path / "secure").mkdir()
+    (tmp_path / "secure" / "router.json5").write_text("{}")
+    secure = tmp_path / "secure-hosts.toml"
+    secure.write_text('tls = "secure"\n' + HOSTS.replace('mode = "peer"', 'mode = "client"'))
+    out = CliRunner().invoke(app, ["run", "tests/short.toml", "--hosts", str(secure), "--print"]).output
+    d = tmp_path / "secure"
+    assert f"zflock router --config {d}/router.json5" in out
+    assert f"--connect tls/10.77.0.1:7447 --zenoh-config {d}/agent-3.json5" in out and "--mode" not in out
+    secure.write_text('tls = "secure"\n' + HOSTS)
+    with pytest.raises(HostsError, match="hosts.1..mode: peer links would bypass the router's access control"):
+        load_hosts(secure)
+    secure.write_text('tls = "nowhere"\n' + HOSTS)
+    with pytest.raises(HostsError, match="has no router.json5"):
+        load_hosts(secure)
+
+
 def namespaces() -> set[str]:
     """The labs' namespaces that exist now (other programs' namespaces are not counted)."""
     listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
@@ -114,7 +133,7 @@ def test_lab_removes_everything_when_creation_fails_halfway(monkeypatch):
     assert namespaces() == before
 
 
-def test_run_over_four_namespace_hosts_equals_the_single_host_run(tmp_path, hosts_file):
+def test_runs_over_four_namespace_hosts_plain_and_tls_equal_the_single_host_run(tmp_path, hosts_file):
     reason = netns_unavailable()
     if reason:
         pytest.skip(reason)
@@ -125,9 +144,18 @@ def test_run_over_four_namespace_hosts_equals_the_single_host_run(tmp_path, host
     assert spread.ok, spread.failure + log_tail(tmp_path / "hosts" / "logs")
     single = launch_run(scenario, "tests/short.toml", tmp_path / "single")
     assert single.ok, single.failure
-    a, b = np.load(tmp_path / "hosts" / "series.npz"), np.load(tmp_path / "single" / "series.npz")
-    for key in EXACT:
-        assert np.array_equal(a[key], b[key]), f"{key} differs"
+    # The same hosts over TLS with client certificates and the access control, all clients.
+    if shutil.which("openssl") is not None:
+        write_secure_setup(tmp_path / "secure", scenario.n, ["10.77.0.1"], 7447)
+        secure_hosts = tmp_path / "secure-hosts.toml"
+        secure_hosts.write_text('tls = "secure"\n' + hosts_file.read_text().replace('mode = "peer"', 'mode = "client"'))
+        secure = launch_hosts(scenario, "tests/short.toml", tmp_path / "tls", load_hosts(secure_hosts))
+        assert secure.ok, secure.failure + log_tail(tmp_path / "tls" / "logs")
+    b = np.load(tmp_path / "single" / "series.npz")
+    for run in ("hosts", "tls") if shutil.which("openssl") else ("hosts",):
+        a = np.load(tmp_path / run / "series.npz")
+        for key in EXACT:
+            assert np.array_equal(a[key], b[key]), f"{run}: {key} differs"
     m = spread.metrics
     assert {p["role"] for p in m["processes"]} == {"launcher", "router", "world"} | {f"agent {i}" for i in range(1, 6)}
     run_id = m["run_id"]

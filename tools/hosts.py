@@ -2,6 +2,8 @@
 
     port = 7447                 # the router's TCP port
     subnet = "10.77.0.0/24"     # local runs: the subnet of the namespaces
+    tls = "secure"              # optional: a `zflock secure` folder (relative to this file):
+                                # TLS + access control, every host in client mode
 
     [[hosts]]
     name = "base"
@@ -65,6 +67,7 @@ class HostsPlan:
     port: int
     subnet: str
     hosts: tuple[Host, ...]
+    tls: Path | None = None
 
     @property
     def router(self) -> Host:
@@ -76,7 +79,7 @@ class HostsPlan:
 
     @property
     def router_endpoint(self) -> str:
-        return f"tcp/{self.router.address}:{self.port}"
+        return f"{'tls' if self.tls else 'tcp'}/{self.router.address}:{self.port}"
 
     def check_agents(self, n: int) -> None:
         """Every agent 1..n on exactly one host, or HostsError."""
@@ -98,7 +101,7 @@ def load_hosts(path: str | Path) -> HostsPlan:
     def fail(field: str, problem: str) -> HostsError:
         return HostsError(f"{source}: {field}: {problem}")
 
-    unknown = set(data) - {"port", "subnet", "hosts"}
+    unknown = set(data) - {"port", "subnet", "hosts", "tls"}
     if unknown:
         raise fail(sorted(unknown)[0], "unknown key")
     port = data.get("port", 7447)
@@ -109,6 +112,13 @@ def load_hosts(path: str | Path) -> HostsPlan:
         ipaddress.ip_network(subnet)
     except (TypeError, ValueError) as exc:
         raise fail("subnet", str(exc))
+    tls = data.get("tls")
+    if tls is not None:
+        if not isinstance(tls, str) or not tls:
+            raise fail("tls", f"expected the path of a `zflock secure` folder, got {tls!r}")
+        tls = (Path(path).parent / tls).resolve()
+        if not (tls / "router.json5").is_file():
+            raise fail("tls", f"{tls} has no router.json5 (write it with zflock secure)")
     rows = data.get("hosts")
     if not isinstance(rows, list) or not rows:
         raise fail("hosts", "expected a non-empty array of [[hosts]] tables")
@@ -137,6 +147,8 @@ def load_hosts(path: str | Path) -> HostsPlan:
         mode = row.get("mode", "client")
         if mode not in MODES:
             raise fail(f"{where}.mode", f"{mode!r} is not one of {', '.join(MODES)}")
+        if tls is not None and mode == "peer":
+            raise fail(f"{where}.mode", "peer links would bypass the router's access control: use client with tls")
         hosts.append(Host(name, address, flags["router"], flags["world"], tuple(agents), mode))
     for key in ("router", "world"):
         count = sum(getattr(h, key) for h in hosts)
@@ -146,31 +158,35 @@ def load_hosts(path: str | Path) -> HostsPlan:
         values = [getattr(h, key) for h in hosts]
         if len(set(values)) != len(values):
             raise fail("hosts", f"two hosts have the same {key}")
-    return HostsPlan(source, port, subnet, tuple(hosts))
+    return HostsPlan(source, port, subnet, tuple(hosts), tls)
 
 
 def host_commands(
     plan: HostsPlan, scenario_source: str, run_id: str, scenario: Scenario, out: str
 ) -> dict[str, list[tuple[str, list[str]]]]:
     """Per host, its processes as (role, ``python`` arguments), the router first."""
-    router = plan.router_endpoint
     commands = {}
     for h in plan.hosts:
         cmds = []
         if h.router:
-            cmds.append(("router", ["-m", "tools.router", "--listen", f"tcp/{h.address}:{plan.port}"]))
+            listen = (["--config", str(plan.tls / "router.json5")] if plan.tls
+                      else ["--listen", f"tcp/{h.address}:{plan.port}"])
+            cmds.append(("router", ["-m", "tools.router", *listen]))
         if h.world:
             world = ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", out,
                      "--run-id", run_id, "--clock", scenario.clock]
-            cmds.append(("world", world + _zenoh_args(h, router)))
+            cmds.append(("world", world + _zenoh_args(plan, h, "world")))
         for i in h.agents:
-            cmds.append((f"agent {i}", ["-m", "agent", "--id", str(i), "--run-id", run_id, *_zenoh_args(h, router)]))
+            cmds.append((f"agent {i}", ["-m", "agent", "--id", str(i), "--run-id", run_id,
+                                        *_zenoh_args(plan, h, f"agent-{i}")]))
         commands[h.name] = cmds
     return commands
 
 
-def _zenoh_args(host: Host, router: str) -> list[str]:
-    args = ["--mode", host.mode, "--connect", router]
+def _zenoh_args(plan: HostsPlan, host: Host, identity: str) -> list[str]:
+    if plan.tls:  # the identity's own certificate; its json5 keeps it a client
+        return ["--connect", plan.router_endpoint, "--zenoh-config", str(plan.tls / f"{identity}.json5")]
+    args = ["--mode", host.mode, "--connect", plan.router_endpoint]
     if host.mode == "peer":
         args += ["--listen", f"tcp/{host.address}:0"]
     return args
