@@ -17,7 +17,7 @@ from tools.cli import app
 from tools.hosts import HostsError, launch_hosts, load_hosts
 from tools.launcher import launch_run
 from tools.netns import NetnsLab, netns_unavailable
-from tools.secure import write_secure_setup
+from tools.secure import router_config, write_json5, write_secure_setup
 from world.scenario import load_scenario
 
 HOSTS = """
@@ -90,7 +90,8 @@ def test_print_gives_the_commands_for_real_machines(hosts_file):
 
 def test_tls_hosts_use_each_process_s_certificate_and_refuse_peers(tmp_path, hosts_file):
     (tmp_path / "secure").mkdir()
-    (tmp_path / "secure" / "router.json5").write_text("{}")
+    router = router_config(str(tmp_path / "secure"), ["tls/10.77.0.1:7447"], 5)
+    write_json5(tmp_path / "secure" / "router.json5", router, "test")
     secure = tmp_path / "secure-hosts.toml"
     secure.write_text('tls = "secure"\n' + HOSTS.replace('mode = "peer"', 'mode = "client"'))
     out = CliRunner().invoke(app, ["run", "tests/short.toml", "--hosts", str(secure), "--print"]).output
@@ -99,6 +100,9 @@ def test_tls_hosts_use_each_process_s_certificate_and_refuse_peers(tmp_path, hos
     assert f"--connect tls/10.77.0.1:7447 --zenoh-config {d}/agent-3.json5" in out and "--mode" not in out
     secure.write_text('tls = "secure"\n' + HOSTS)
     with pytest.raises(HostsError, match="hosts.1..mode: peer links would bypass the router's access control"):
+        load_hosts(secure)
+    secure.write_text('tls = "secure"\n' + HOSTS.replace("port = 7447", "port = 7448").replace('"peer"', '"client"'))
+    with pytest.raises(HostsError, match=r"listens on \['tls/10.77.0.1:7447'\], not tls/10.77.0.1:7448"):
         load_hosts(secure)
     secure.write_text('tls = "nowhere"\n' + HOSTS)
     with pytest.raises(HostsError, match="has no router.json5"):

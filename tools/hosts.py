@@ -27,6 +27,7 @@ command to run on each host instead.
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import queue
 import select
@@ -36,6 +37,8 @@ import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+import zenoh
 
 from agent.wire import Codec
 from tools.launcher import Child, RunResult, _end_all, _finish, _supervise, new_run_id
@@ -158,7 +161,16 @@ def load_hosts(path: str | Path) -> HostsPlan:
         values = [getattr(h, key) for h in hosts]
         if len(set(values)) != len(values):
             raise fail("hosts", f"two hosts have the same {key}")
-    return HostsPlan(source, port, subnet, tuple(hosts), tls)
+    plan = HostsPlan(source, port, subnet, tuple(hosts), tls)
+    if tls is not None:
+        try:
+            listening = json.loads(zenoh.Config.from_file(str(tls / "router.json5")).get_json("listen/endpoints"))
+        except (zenoh.ZError, ValueError) as exc:
+            raise fail("tls", f"{tls}/router.json5: {exc}")
+        if plan.router_endpoint not in listening:
+            raise fail("tls", f"{tls}/router.json5 listens on {listening}, not {plan.router_endpoint} "
+                              "(zflock secure --address ADDRESS --port PORT writes it)")
+    return plan
 
 
 def host_commands(
