@@ -23,7 +23,7 @@ LivelinessCallback = Callable[[str, bool], None]
 
 
 def zenoh_config(
-    mode: str = "peer",
+    mode: str | None = "peer",
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | None = None,
@@ -34,10 +34,12 @@ def zenoh_config(
     ``open`` does not wait for scouted peers (it returns in milliseconds; readiness is proven
     by the run's own handshake instead). A client keeps trying its endpoints for up to
     ``CLIENT_CONNECT_S`` (Zenoh's default fails at once), so a client started before the
-    process it connects to is listening, or through a proxy, still joins.
+    process it connects to is listening, or through a proxy, still joins. ``mode=None`` keeps the
+    file's mode (a TLS client preset must stay a client), or peer without a file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not config_file:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
     conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000}))

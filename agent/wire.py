@@ -19,6 +19,8 @@ WIRE_VERSION = 1
 WORLD_ID = 0
 ROOT = "zflock"
 MAX_PAYLOAD = 1 << 16  # bytes; the largest real message (sensing of 50 neighbours) is ~3 kB
+POSE_FEED_KEY = f"{ROOT}/tracker/poses"  # default key of the pose feed; outside every run
+POSE_FEED_RUN = "tracker"  # the run-id slot of a pose frame (a feed outlives runs)
 
 
 class Kind(IntEnum):
@@ -34,6 +36,10 @@ class Kind(IntEnum):
     FAULT_CHANGE = 9  # world -> agents: [from tick, plan TOML ("" = no faults)]
     FAULT_ACK = 10  # agent -> world on its command key: [from tick] of the change it applied
     FAULT_REPLY = 11  # world -> zflock fault: [request id, what happened (dict)]
+    CONFIG = 12  # world -> agent, as the reply to its config query: its share of the run
+    TIMING = 13  # agent -> world on its command key, realtime: one control step's timing
+    REPORT = 14  # agent -> world on its command key, after STOP: the agent's own totals
+    POSES = 15  # pose feed (motion capture bridge) -> world in tracker mode
 
 FAULT_ACTIONS = ("set", "clear", "show")
 
@@ -88,6 +94,20 @@ class Keys:
 
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    def config(self, agent: int) -> str:
+        return f"{self.prefix}/config/{agent}"
+
+    @staticmethod
+    def config_of_any_run(agent: int) -> str:
+        """What an agent that knows only its id queries: its config key in every run."""
+        return f"{ROOT}/*/config/{agent}"
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        """The run id part of a key of any run (``''`` when it is not a run key)."""
+        parts = key.split("/")
+        return parts[1] if len(parts) > 2 and parts[0] == ROOT else ""
 
     @staticmethod
     def channel_of(key: str) -> str:
@@ -170,6 +190,73 @@ class Command:
     estimates: np.ndarray
 
 
+@dataclass(frozen=True)
+class Timing:
+    """A batch of consecutive realtime control steps of agent ``sender``, for the record.
+
+    Attributes
+    ----------
+    steps : (S,) ints
+        The agent's own loop counts (0, 1, ...).
+    period_s : (S,)
+        Wall time since the previous step started, s (0 for step 0).
+    late_s : (S,)
+        How far after its deadline each step started, s.
+    compute_s : (S,)
+        Wall time of each step's control computation, s.
+    sensing_tick : (S,) ints
+        World tick of the measurement used (-1: the step halted instead).
+    neighbour_age_ticks : (S, m) ints
+        Per neighbour (agent's order): world ticks between the measurement the neighbour's
+        message was computed from and the one the step used (negative: the neighbour's is
+        newer). Rows of halted steps are zero.
+    """
+
+    sender: int
+    steps: np.ndarray
+    period_s: np.ndarray
+    late_s: np.ndarray
+    compute_s: np.ndarray
+    sensing_tick: np.ndarray
+    neighbour_age_ticks: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """One frame of the pose feed: what a motion-capture or camera bridge publishes.
+
+    Attributes
+    ----------
+    seq : int
+        Frame counter of the feed, increasing.
+    t : float
+        Feed time stamp, s (the feed's own clock; receivers use arrival time for ages).
+    ids : (N,) ints
+        Robot (agent) ids of the rows of ``poses``; a frame may hold any subset.
+    poses : (N, 3)
+        [x m, y m, theta rad] in the tracker's world frame.
+    """
+
+    seq: int
+    t: float
+    ids: tuple[int, ...]
+    poses: np.ndarray
+
+
+def encode_pose_frame(frame: PoseFrame) -> bytes:
+    """A pose frame as ``[version, "tracker", POSES, 0, seq, [t, ids, flat poses]]``."""
+    body = [float(frame.t), [int(i) for i in frame.ids], _floats(frame.poses)]
+    return msgpack.packb([WIRE_VERSION, POSE_FEED_RUN, int(Kind.POSES), WORLD_ID, int(frame.seq), body])
+
+
+def decode_pose_frame(payload: bytes) -> PoseFrame:
+    """The inverse of :func:`encode_pose_frame`; raises WireError for anything invalid."""
+    kind, _, seq, frame = Codec(POSE_FEED_RUN, 0).decode(payload)
+    if kind is not Kind.POSES:
+        raise WireError("kind")
+    return frame
+
+
 def _floats(values: np.ndarray) -> list[float]:
     return np.asarray(values, dtype=float).ravel().tolist()
 
@@ -212,6 +299,20 @@ class Codec:
 
     def fault_reply(self, request_id: str, info: dict) -> bytes:
         return self._pack(Kind.FAULT_REPLY, WORLD_ID, -1, [request_id, info])
+    def config(self, agent: int, plan: dict) -> bytes:
+        """Agent ``agent``'s plan (``{"agent": AgentConfig dict, "clock": ..., ...}``)."""
+        return self._pack(Kind.CONFIG, WORLD_ID, agent, [plan])
+
+    def timing(self, t: Timing) -> bytes:
+        ages = np.asarray(t.neighbour_age_ticks, dtype=int)
+        body = [
+            _ints(t.steps), _floats(t.period_s), _floats(t.late_s), _floats(t.compute_s),
+            _ints(t.sensing_tick), ages.shape[1], _ints(ages),
+        ]
+        return self._pack(Kind.TIMING, t.sender, int(t.steps[0]), body)
+
+    def report(self, sender: int, body: dict) -> bytes:
+        return self._pack(Kind.REPORT, sender, -1, [body])
 
     def sense(self, s: Sensing) -> bytes:
         body = [
@@ -236,10 +337,10 @@ class Codec:
         """Return ``(kind, sender, tick, message)``; raise WireError for anything invalid.
 
         ``message`` is a Sensing, Estimate or Command for those kinds, the pid for READY,
-        the reason for STOP, the dict for STATUS, None for HELLO, PROBE and FAULT_ACK
-        (whose tick is the change's), ``(request id, action, plan TOML, from tick)`` for
-        FAULT_REQUEST, the plan TOML for FAULT_CHANGE (tick: from when), and
-        ``(request id, dict)`` for FAULT_REPLY.
+        the reason for STOP, the dict for STATUS, CONFIG and REPORT, a Timing or a PoseFrame,
+        None for HELLO, PROBE and FAULT_ACK (whose tick is the change's),
+        ``(request id, action, plan TOML, from tick)`` for FAULT_REQUEST, the plan TOML for
+        FAULT_CHANGE (tick: from when), and ``(request id, dict)`` for FAULT_REPLY.
         """
         if len(payload) > MAX_PAYLOAD:
             raise WireError("oversized")
@@ -293,11 +394,31 @@ class Codec:
         if kind is Kind.STOP:
             (reason,) = body
             return str(reason)
-        if kind is Kind.STATUS:
+        if kind in (Kind.STATUS, Kind.CONFIG, Kind.REPORT):
             (info,) = body
             if not isinstance(info, dict):
-                raise WireError("status body")
+                raise WireError(f"{kind.name.lower()} body")
             return info
+        if kind is Kind.TIMING:
+            steps, period, late, compute, sensing_tick, m, ages = body
+            steps = _int_vector(steps, None)
+            size = steps.size
+            if type(m) is not int or m < 0 or size == 0:
+                raise WireError("timing body")
+            return Timing(
+                sender,
+                steps,
+                _vector(period, size),
+                _vector(late, size),
+                _vector(compute, size),
+                _int_vector(sensing_tick, size),
+                _int_vector(ages, size * m).reshape(size, m),
+            )
+        if kind is Kind.POSES:
+            t, ids, flat = body
+            if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
+                raise WireError("poses body")
+            return PoseFrame(tick, _finite(t), tuple(ids), _vector(flat, 3 * len(ids)).reshape(-1, 3))
         if kind is Kind.SENSE:
             t, rel_pos, rel_head, compass, refs, ref_rate = body
             rel_head = _vector(rel_head, None)
@@ -328,6 +449,18 @@ class Codec:
             u=_vector(u, 2),
             estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
         )
+
+
+def _ints(values) -> list[int]:
+    return np.asarray(values, dtype=int).ravel().tolist()
+
+
+def _int_vector(values: object, size: int | None) -> np.ndarray:
+    if not isinstance(values, list) or (size is not None and len(values) != size):
+        raise WireError("wrong vector length")
+    if any(type(x) is not int for x in values):
+        raise WireError("non-integer value")
+    return np.array(values, dtype=int)
 
 
 def _finite(x: object) -> float:

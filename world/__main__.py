@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -10,9 +11,14 @@ import zenoh
 
 from agent.faults import FaultPlanError, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import ZenohTransport, zenoh_config
-from world.process import WorldError, run_world
-from world.scenario import ScenarioError, load_scenario
+from agent.transport import zenoh_config
+from agent.wire import POSE_FEED_KEY
+from world.process import WorldError
+from world.scenario import CLOCKS, ScenarioError, load_scenario
+from tools.launcher import new_run_id
+from world.serve import serve_world
+
+CONNECT_TIMEOUT_MS = 30_000
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,12 +26,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", required=True, help="built-in name or TOML file")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--faults", default=None, help="fault plan TOML (replaces the scenario's own)")
-    parser.add_argument("--out", required=True, help="run folder")
-    parser.add_argument("--run-id", required=True)
+    parser.add_argument("--out", default=None, help="run folder (default runs/<name>-<run id>)")
+    parser.add_argument("--run-id", default=None, help="default: a new one")
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
-    parser.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
+    parser.add_argument("--mode", default=None, choices=["peer", "client", "router"], help="default: the config file's, else peer")
     parser.add_argument("--zenoh-config", default=None)
+    parser.add_argument("--clock", default=None, choices=CLOCKS, help="override the scenario's clock")
+    parser.add_argument(
+        "--tracker", nargs="?", const=POSE_FEED_KEY, default=None, metavar="KEY",
+        help=f"tracker mode (realtime): poses from this pose-feed key (default {POSE_FEED_KEY})",
+    )
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     args = parser.parse_args(argv)
     end_on_signals()
@@ -43,10 +54,19 @@ def main(argv: list[str] | None = None) -> int:
         except FaultPlanError as exc:
             print(str(exc), file=sys.stderr)
             return 2
+    if args.tracker is not None:
+        args.clock = "realtime"
+    if args.clock is not None:
+        scenario = scenario.with_clock(args.clock)
+    run_id = args.run_id or new_run_id()
+    out = Path(args.out or f"runs/{scenario.name}-{run_id}")
+    print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
     conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    # A router may start after the world, and a TLS handshake on a loaded host can fail once.
+    conf.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
     try:
-        with zenoh.open(conf) as session, ZenohTransport(session) as transport:
-            run_world(scenario, transport, args.run_id, Path(args.out))
+        with zenoh.open(conf) as session:
+            serve_world(scenario, session, run_id, out, tracker_key=args.tracker)
     except WorldError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1

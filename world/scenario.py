@@ -23,10 +23,26 @@ from world.geometry import hull_depth
 from world.sensing import NoiseModel
 from world.signals import TARGET_MODELS, VELOCITY_PROFILES
 
-CLOCKS = ("lockstep",)
+CLOCKS = ("lockstep", "realtime")
 # How deep (relative to the formation's size) p*_leader must be inside the followers' hull to
 # count as strictly inside: guards against a leader placed on an edge passing on rounding.
 HULL_STRICTNESS = 1e-9
+
+
+@dataclass(frozen=True)
+class RealtimeRates:
+    """The rates of the ``realtime`` clock (ignored by ``lockstep``).
+
+    Attributes
+    ----------
+    control_hz : each agent's own control loop, Hz (30 Hz as on the Robotarium).
+    world_hz : the world's integration and sensing rate, Hz.
+    watchdog_s : a robot stops when its newest command or measurement is older, s.
+    """
+
+    control_hz: float = 30.0
+    world_hz: float = 100.0
+    watchdog_s: float = 0.1
 
 
 class ScenarioError(ValueError):
@@ -92,6 +108,7 @@ class Scenario:
     rigidity_rank: int
     warnings: tuple[str, ...] = field(default=())
     faults: FaultPlan | None = None
+    realtime: RealtimeRates = field(default=RealtimeRates())
 
     @property
     def n(self) -> int:
@@ -197,6 +214,10 @@ class Scenario:
 
     def with_faults(self, plan: FaultPlan | None) -> "Scenario":
         return _replace(self, faults=plan)
+    def with_clock(self, clock: str) -> "Scenario":
+        if clock not in CLOCKS:
+            raise ScenarioError(f"{self.source}: clock: {clock!r} is not one of {', '.join(CLOCKS)}")
+        return _replace(self, clock=clock)
 
     def resolved_initial_poses(self) -> np.ndarray:
         """Initial poses (n, 3): the explicit ones, or drawn from the box with the seed."""
@@ -542,6 +563,14 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
             faults = parse_fault_table(top.table("faults").data, source, n, Path(source).parent)
         except FaultPlanError as exc:
             raise ScenarioError(str(exc)) from None
+
+    rt = top.table("realtime", required=False)
+    realtime = RealtimeRates(
+        control_hz=rt.number("control_hz", RealtimeRates.control_hz, positive=True),
+        world_hz=rt.number("world_hz", RealtimeRates.world_hz, positive=True),
+        watchdog_s=rt.number("watchdog_s", RealtimeRates.watchdog_s, positive=True),
+    )
+    rt.reject_unknown()
     top.reject_unknown()
 
     scenario = Scenario(
@@ -575,6 +604,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         rigidity_rank=rank,
         warnings=tuple(warnings),
         faults=faults,
+        realtime=realtime,
     )
     if law == "target":
         scenario = _replace(scenario, warnings=scenario.warnings + _target_warnings(scenario))
@@ -736,6 +766,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         data["limits"] = limits
     if s.noise.active:
         data["noise"] = {f.name: getattr(s.noise, f.name) for f in fields(s.noise)}
+    if s.clock == "realtime" or s.realtime != RealtimeRates():
+        data["realtime"] = {f.name: getattr(s.realtime, f.name) for f in fields(s.realtime)}
     return data
 
 
