@@ -320,3 +320,10 @@ def test_run_rejects_a_bad_plan_file_before_starting_anything(tmp_path):
     assert result.exit_code == 2
     assert result.output.strip() == f"error: {plan}: faults.link[0].loss.p: must be <= 1, got 2"
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "docs" / "faults").glob("*.toml")), ids=lambda p: p.name)
+def test_the_example_plans_are_valid(path):
+    from agent.faults import load_fault_plan
+
+    assert not load_fault_plan(path, n=5).empty
