@@ -1075,6 +1075,23 @@ def load_fault_plan(path: str | Path, n: int | None = None) -> FaultPlan:
     return parse_fault_text(text, str(path), n, path.parent)
 
 
+def plan_warnings(plan: FaultPlan, edges: set[tuple[int, int]], source: str) -> list[str]:
+    """Soft problems of a plan for a graph with undirected 1-based ``edges``: estimate links
+    that are no edge (they carry nothing, so the phase never applies there)."""
+    out = []
+    for r, rule in enumerate(plan.rules):
+        if "est" in rule.channels and rule.links is not None:
+            stray = sorted((a, b) for a, b in rule.links if WORLD not in (a, b) and (min(a, b), max(a, b)) not in edges)
+            if stray:
+                out.append(f"{source}: faults.link[{r}].links: {stray[0]} is not an edge of the formation: "
+                           "no estimate travels on it")
+    for p, part in enumerate(plan.partitions):
+        stray = sorted((a, b) for a, b in part.cut if (min(a, b), max(a, b)) not in edges)
+        if stray:
+            out.append(f"{source}: faults.partition[{p}].cut: {stray[0]} is not an edge of the formation")
+    return out
+
+
 def apply_change(faults: Faults, from_tick: int, plan_toml: str) -> bool:
     """Put a live change (a plan TOML, "" for none) in force from ``from_tick``, once: a
     repeated change is a no-op. Returns True if it was new; raises ValueError (or

@@ -327,3 +327,12 @@ def test_the_example_plans_are_valid(path):
     from agent.faults import load_fault_plan
 
     assert not load_fault_plan(path, n=5).empty
+
+
+def test_a_link_that_is_no_edge_is_a_warning():
+    from agent.faults import plan_warnings
+
+    p = rule(links=[[2, 4], [1, 2]])
+    assert plan_warnings(p, {(1, 2), (2, 3)}, "plan.toml") == [
+        "plan.toml: faults.link[0].links: (2, 4) is not an edge of the formation: no estimate travels on it"
+    ]

@@ -36,16 +36,18 @@ ReportOpt = Annotated[bool, typer.Option("--report", help="draw the run's figure
 
 
 def _load(source: str, seed: int | None, faults: Path | None = None) -> Scenario:
-    from agent.faults import FaultPlanError, load_fault_plan
+    from agent.faults import FaultPlanError, load_fault_plan, plan_warnings
 
+    warnings = []
     try:
         scenario = load_scenario(source)
         if faults is not None:
             scenario = scenario.with_faults(load_fault_plan(faults, scenario.n))
+            warnings = plan_warnings(scenario.faults, {(int(a) + 1, int(b) + 1) for a, b in scenario.edges}, str(faults))
     except (ScenarioError, FaultPlanError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
-    for warning in scenario.warnings:
+    for warning in [*scenario.warnings, *warnings]:
         typer.echo(f"warning: {warning}", err=True)
     return scenario if seed is None else scenario.with_seed(seed)
 
@@ -55,9 +57,9 @@ def _out(out: Path | None, scenario: Scenario, suffix: str = "") -> Path:
 
 
 @app.command()
-def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
-    """Validate a scenario without running it and print what was found."""
-    s = _load(scenario, None)
+def check(scenario: ScenarioArg = DEFAULT_SCENARIO, faults: FaultsOpt = None) -> None:
+    """Validate a scenario (and a fault plan) without running it and print what was found."""
+    s = _load(scenario, None, faults)
     table = Table(show_header=False, box=None)
     table.add_row("scenario", f"{s.name} ({s.source})")
     table.add_row("law / clock", f"{s.law} / {s.clock}")
@@ -72,6 +74,11 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO) -> None:
         _target_rows(table, s)
     table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
     table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
+    if s.faults is not None:
+        f = s.faults
+        age = f"max age {f.max_age:g} s" if f.staleness == "max_age" else "hold-last"
+        table.add_row("faults", f"{len(f.rules)} link phase(s), {len(f.partitions)} partition(s), "
+                      f"{len(f.freezes)} freeze(s); {age}; seed {f.seed if f.seed is not None else s.seed}")
     console.print(table)
     console.print("ok" + (f" with {len(s.warnings)} warning(s)" if s.warnings else ""))
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.config import LAWS, LEADER_ESTIMATES, AgentConfig, Gains
-from agent.faults import FaultPlan, FaultPlanError, parse_fault_table, plan_to_toml
+from agent.faults import FaultPlan, FaultPlanError, parse_fault_table, plan_to_toml, plan_warnings
 from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
 from world.geometry import hull_depth
 from world.sensing import NoiseModel
@@ -542,6 +542,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
             faults = parse_fault_table(top.table("faults").data, source, n, Path(source).parent)
         except FaultPlanError as exc:
             raise ScenarioError(str(exc)) from None
+        warnings += plan_warnings(faults, {(int(a) + 1, int(b) + 1) for a, b in edges}, source)
     top.reject_unknown()
 
     scenario = Scenario(
