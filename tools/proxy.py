@@ -213,15 +213,15 @@ class _Line:
 
 
 class LinkProxy:
-    """Forward ``listen`` -> ``to`` through ``plan`` (one plan for both directions, or
-    ``plan`` up and ``down_plan`` down; None in a direction means no faults there)."""
+    """Forward ``listen`` -> ``to`` through ``plan`` up and ``down_plan`` down (default: the
+    same plan both ways; ``FaultPlan()`` is no faults)."""
 
     def __init__(self, listen: Endpoint, to: Endpoint, plan: FaultPlan, seed: int = 0, *,
-                 down_plan: FaultPlan | None | str = "same", rto_s: float = 0.2):
+                 down_plan: FaultPlan | None = None, rto_s: float = 0.2):
         if listen.protocol != to.protocol:
             raise ProxyError(f"{listen} -> {to}: both ends must be udp or both tcp")
         self.listen, self.to, self.seed, self.rto_s = listen, to, seed, rto_s
-        self.plans = {"up": plan, "down": plan if down_plan == "same" else (down_plan or FaultPlan())}
+        self.plans = {"up": plan, "down": plan if down_plan is None else down_plan}
         self.stats = {d: DirectionStats() for d in DIRECTIONS}
         self.loop: asyncio.AbstractEventLoop | None = None
         self.t0 = 0.0
@@ -232,11 +232,11 @@ class LinkProxy:
         self._closers: list = []
         self.bound: Endpoint | None = None
 
-    def set_plan(self, plan: FaultPlan, down_plan: FaultPlan | None | str = "same") -> None:
-        """Change the plan from now on (thread-safe); fates of packets already judged stand."""
+    def set_plan(self, plan: FaultPlan, down_plan: FaultPlan | None = None) -> None:
+        """Change the plans from now on (thread-safe); fates of packets already judged stand."""
         def change():
             self.plans["up"] = plan
-            self.plans["down"] = plan if down_plan == "same" else (down_plan or FaultPlan())
+            self.plans["down"] = plan if down_plan is None else down_plan
         if self.loop is None:
             change()
         else:
