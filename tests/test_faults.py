@@ -320,3 +320,19 @@ def test_run_rejects_a_bad_plan_file_before_starting_anything(tmp_path):
     assert result.exit_code == 2
     assert result.output.strip() == f"error: {plan}: faults.link[0].loss.p: must be <= 1, got 2"
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "docs" / "faults").glob("*.toml")), ids=lambda p: p.name)
+def test_the_example_plans_are_valid(path):
+    from agent.faults import load_fault_plan
+
+    assert not load_fault_plan(path, n=5).empty
+
+
+def test_a_link_that_is_no_edge_is_a_warning():
+    from agent.faults import plan_warnings
+
+    p = rule(links=[[2, 4], [1, 2]])
+    assert plan_warnings(p, {(1, 2), (2, 3)}, "plan.toml") == [
+        "plan.toml: faults.link[0].links: (2, 4) is not an edge of the formation: no estimate travels on it"
+    ]
