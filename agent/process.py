@@ -19,10 +19,10 @@ import numpy as np
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
 from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
-from agent.lifecycle import cpu_times
+from agent.lifecycle import Presence, cpu_times
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
-from agent.wire import Codec, Keys, Kind, WireError
+from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
 
 SENSE = "sense"
 WORLD_TOKEN = "world-token"
@@ -61,6 +61,7 @@ def run_agent(
     silence_timeout_s: float = 30.0,
     repeat_s: float = 0.02,
     faults: Faults | None = None,
+    token_grace_s: float = 1.0,
 ) -> AgentReport:
     """Run one agent until the world says STOP. Raises AgentError on failure.
 
@@ -100,20 +101,30 @@ def run_agent(
     oldest_useful = {j: 0 for j in neighbours}
     newest_sense = [-1]  # the newest tick whose sensing arrived
     world_seen = False
+    presence = Presence(token_grace_s)
+
+    def check_world() -> None:
+        if presence.gone(time.monotonic()) is not None:
+            raise AgentError(
+                f"agent {me}: the world process disappeared (liveliness token dropped, silent for {token_grace_s:g} s)"
+            )
 
     def receive(timeout: float):
         """One decoded message (source, kind, tick, body); None when it was consumed here
         (an estimate, a token change) or rejected. Raises _Silence on timeout."""
         nonlocal world_seen
+        check_world()
         try:
-            source, key, payload = inbox.get(timeout=timeout)
+            source, key, payload = inbox.get(timeout=presence.wait_limit(timeout, time.monotonic()))
         except queue.Empty:
+            check_world()
             raise _Silence from None
         if source == WORLD_TOKEN:
             if payload:
                 world_seen = True
+                presence.heard(WORLD_ID)
             elif world_seen:
-                raise AgentError(f"agent {me}: the world process disappeared (liveliness token dropped)")
+                presence.dropped(WORLD_ID, time.monotonic())
             return None
         report.keys_received.add(key)
         try:
@@ -133,6 +144,8 @@ def run_agent(
         if sender != expected_sender:
             report.rejected["sender"] += 1
             return None
+        if source == SENSE:
+            presence.heard(WORLD_ID)
         if kind is Kind.ESTIMATE:
             if tick < oldest_useful[source] or tick in estimates[source]:
                 report.repeated += 1  # a repeat (or a copy) of a tick already held or used

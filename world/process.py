@@ -19,6 +19,7 @@ import numpy as np
 from agent.faults import Faults, fault_ledger, run_links
 from agent.inbox import CommandInbox, applied_commands
 from agent.lifecycle import cpu_since, cpu_times
+from agent.lifecycle import Presence
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -50,6 +51,7 @@ def run_world(
     status_every_s: float = 0.25,
     departure_timeout_s: float = 10.0,
     repeat_s: float = 0.02,
+    token_grace_s: float = 1.0,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
@@ -81,21 +83,30 @@ def run_world(
     transport.declare_token(keys.alive_world())
 
     alive: set[int] = set()
+    presence = Presence(token_grace_s)
     ready: dict[int, int] = {}
 
+    def check_presence() -> None:
+        gone = presence.gone(time.monotonic())
+        if gone is not None:
+            raise WorldError(f"agent {gone} disappeared (liveliness token dropped, silent for {token_grace_s:g} s)")
+
     def receive(timeout: float):
+        check_presence()
         try:
-            source, payload = inbox.get(timeout=timeout)
+            source, payload = inbox.get(timeout=presence.wait_limit(timeout, time.monotonic()))
         except queue.Empty:
+            check_presence()
             raise _Silence from None
         if source == TOKEN:
             key, is_alive = payload
             agent = int(key.rsplit("/", 1)[1])
             if is_alive:
                 alive.add(agent)
+                presence.heard(agent)
             elif agent in alive:
                 alive.discard(agent)
-                raise WorldError(f"agent {agent} disappeared (liveliness token dropped)")
+                presence.dropped(agent, time.monotonic())
             return None
         try:
             kind, sender, tick, body = codec.decode(payload)
@@ -113,6 +124,7 @@ def run_world(
         if sender != source:
             rejected["sender"] += 1
             return None
+        presence.heard(sender)
         return kind, sender, tick, body
 
     start = time.perf_counter()
