@@ -12,9 +12,14 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
+from agent.faults import parse_fault_table
+from tests.conftest import shortened
 from tests.runs import short_reference_run
+from tools import faults_plot as fp
 from tools import report as rp
 from tools.cli import app
+from tools.reference import run_reference
+from world.scenario import load_scenario
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -22,6 +27,26 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     return short_reference_run(tmp_path_factory.mktemp("run") / "short")
+
+
+# Loss, a partition and a freeze on a short run: every cause of a drop, and stale estimates.
+FAULTS = {
+    "seed": 3,
+    "staleness": "max_age",
+    "max_age": 0.05,
+    "link": [{"loss": {"model": "gilbert", "p": 0.1, "r": 0.4}, "delay": {"model": "uniform", "low": 0.0, "high": 0.03}},
+             {"channels": ["sense"], "links": [[0, 2]], "loss": {"model": "pattern", "every": 4}}],
+    "partition": [{"groups": [[1, 2], [3, 4, 5]], "from": 0.6, "until": 1.0}],
+    "freeze": [{"agents": [4], "from": 1.2, "until": 1.4}],
+}
+
+
+@pytest.fixture(scope="module")
+def fault_run_dir(tmp_path_factory) -> Path:
+    scenario = shortened(load_scenario("paper-flocking"), 2.0, name="paper-flocking-faults")
+    folder = tmp_path_factory.mktemp("faults") / "run"
+    run_reference(scenario.with_faults(parse_fault_table(FAULTS, "test", scenario.n)), folder)
+    return folder
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +76,38 @@ def test_faults_and_realtime_figures_are_skipped_with_a_reason(run_dir, report):
     assert skipped["faults.png"] == "the run has no fault data"
     assert skipped["realtime.png"] == "not a realtime run (clock: reference)"
     assert not (run_dir / "faults.png").exists() and not (run_dir / "realtime.png").exists()
+
+
+def test_a_run_with_faults_gets_a_faults_figure_of_paper_size(fault_run_dir):
+    report = rp.write_report(rp.load_run(fault_run_dir))
+    assert report.written == [fault_run_dir / name for name in ("paths.png", "errors.png", "faults.png")]
+    assert "faults.png" not in dict(report.skipped)
+    width, height = _png_size(fault_run_dir / "faults.png")
+    # 7 in wide (two columns) at 200 dpi; one heatmap per channel with drops, two panels below.
+    assert 1300 <= width <= 1500 and 1000 <= height <= 1800, (width, height)
+
+
+def test_the_replayed_fates_are_the_ledgers(fault_run_dir):
+    run = rp.load_run(fault_run_dir)
+    rows, dropped = fp.link_fates(run)
+    for r, row in enumerate(rows):
+        assert {cause: int(d[r].sum()) for cause, d in dropped.items() if d[r].any()} == row["dropped"]
+    assert all(dropped[cause].any() for cause in ("loss", "partition", "freeze"))
+
+
+def test_a_plan_that_is_not_the_one_run_is_refused(fault_run_dir, tmp_path):
+    folder = tmp_path / "edited"
+    shutil.copytree(fault_run_dir, folder)
+    (folder / "faults.toml").write_text("[faults]\nseed = 4\n[[faults.link]]\nloss = { p = 0.5 }\n")
+    with pytest.raises(rp.ReportError, match="replaying the fault plan delivers"):
+        fp.plot_faults(rp.load_run(folder), folder / "faults.png")
+
+
+def test_time_bins_are_round_and_a_short_remainder_joins_the_last():
+    assert fp.time_bin_ticks(601, 0.01) == 10  # 6 s: 0.1 s bins
+    assert fp.time_bin_ticks(3201, 0.01) == 100  # 32 s: 1 s bins
+    assert fp.bin_starts(601, 10).tolist() == list(range(0, 600, 10))
+    assert fp.bin_starts(606, 10)[-1] == 600
 
 
 def test_desired_centroid_path_integrates_v0_from_the_start():

@@ -14,10 +14,15 @@ Figures, written into the run folder:
 ``errors.png``
     e_ij(t) per edge, theta~_i(t) and ||v^_i - v0|| per agent on one time axis: the paper's
     Fig. 3. A target run has ||v^_Ti - v_T|| and ||e^_Ti - e_T|| in place of the last panel.
-``faults.png``, ``realtime.png``
-    Per-link deliveries and message ages; loop periods, missed deadlines and neighbour
-    message ages of a realtime run (tools/realtime_plot.py, from ``realtime.npz``). Runs
-    without such data report the figure as skipped with the reason.
+``faults.png``
+    Under a fault plan: the dropped fraction of every directed link and channel over time
+    and the ages of the messages receivers held (tools/faults_plot.py, replaying the plan
+    with the ``faults`` ledger of ``metrics.json``).
+``realtime.png``
+    Loop periods, missed deadlines and neighbour message ages of a realtime run
+    (tools/realtime_plot.py, from ``realtime.npz``).
+
+Runs without the data of a figure report it as skipped with the reason.
 
 matplotlib (the ``plots`` extra) is imported only when a figure is drawn.
 """
@@ -330,7 +335,7 @@ def plot_errors(run: Run, path: Path) -> Path:
 def _faults_skip(run: Run) -> str:
     if "faults" not in run.metrics:
         return "the run has no fault data"
-    return "the run's fault section has no per-link time series to draw"
+    return "the run folder has no fault plan to replay (faults.toml or [faults] in scenario.toml)"
 
 
 def _realtime_skip(run: Run) -> str:
@@ -345,7 +350,12 @@ def write_report(run: Run, animate: bool = False) -> Report:
     report = Report()
     report.written.append(plot_paths(run, run.folder / "paths.png"))
     report.written.append(plot_errors(run, run.folder / "errors.png"))
-    report.skipped.append(("faults.png", _faults_skip(run)))
+    from tools.faults_plot import has_fault_plan, plot_faults
+
+    if "faults" in run.metrics and has_fault_plan(run):
+        report.written.append(plot_faults(run, run.folder / "faults.png"))
+    else:
+        report.skipped.append(("faults.png", _faults_skip(run)))
     if (run.folder / "realtime.npz").exists() and "realtime" in run.metrics:
         from tools.realtime_plot import plot_realtime
 
