@@ -20,7 +20,7 @@ from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
-from agent.transport import ZenohTransport, zenoh_config
+from agent.transport import ZenohTransport, zenoh_config, zenoh_error_line
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
     except zenoh.ZError as exc:
-        print(f"{name}: zenoh: {exc}", file=sys.stderr)
+        print(f"{name}: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
         return 1
     finally:
         if body is not None:

@@ -10,6 +10,7 @@ seam, so the control code never knows about it.
 from __future__ import annotations
 
 import json
+import re
 import threading
 from abc import ABC, abstractmethod
 from typing import Callable
@@ -53,6 +54,12 @@ def zenoh_config(
     if connect is not None:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     return conf
+
+
+def zenoh_error_line(exc: Exception) -> str:
+    """A Zenoh error as one readable line: without the Rust source locations it carries."""
+    text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc))
+    return " ".join(text.replace("[", "").replace("]", "").split())
 
 
 class Transport(ABC):

@@ -42,3 +42,35 @@ def test_zenoh_config_has_no_multicast_and_the_endpoints():
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("mode")) == "peer"
+
+
+def test_zenoh_errors_become_one_readable_line():
+    from agent.transport import zenoh_error_line
+
+    raw = (
+        "Can not create a new TCP listener bound to tcp/127.0.0.1:17555: [127.0.0.1:17555: Address already "
+        "in use (os error 98) at /root/.cargo/git/checkouts/zenoh-9c5/cc8/io/zenoh-link-commons/src/tcp.rs:61.] "
+        "at /root/.cargo/git/checkouts/zenoh-9c5/cc8/io/zenoh-links/zenoh-link-tcp/src/unicast.rs:338."
+    )
+    assert zenoh_error_line(RuntimeError(raw)) == (
+        "Can not create a new TCP listener bound to tcp/127.0.0.1:17555: 127.0.0.1:17555: Address already in use (os error 98)"
+    )
+
+
+def test_port_in_use_is_one_line_from_the_world(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run(
+            [sys.executable, "-m", "world", "--scenario", "paper-flocking", "--out", str(tmp_path / "w"),
+             "--listen", f"tcp/127.0.0.1:{port}"],
+            capture_output=True, text=True, timeout=60,
+        )
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert lines == [f"world: zenoh: Can not create a new TCP listener bound to tcp/127.0.0.1:{port}: 127.0.0.1:{port}: Address already in use (os error 98)"]

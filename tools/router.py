@@ -17,7 +17,7 @@ import sys
 import zenoh
 
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import zenoh_config
+from agent.transport import zenoh_config, zenoh_error_line
 
 READY_LINE = "zflock router: listening on"
 
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit:
         return 0
     except zenoh.ZError as exc:
-        print(f"router: zenoh: {exc}", file=sys.stderr)
+        print(f"router: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
         return 1
     return 0
 

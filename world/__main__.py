@@ -11,7 +11,7 @@ import zenoh
 
 from agent.faults import FaultPlanError, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import zenoh_config
+from agent.transport import zenoh_config, zenoh_error_line
 from agent.wire import POSE_FEED_KEY
 from world.process import WorldError
 from world.scenario import CLOCKS, ScenarioError, load_scenario
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"world: {exc}", file=sys.stderr)
         return 1
     except zenoh.ZError as exc:
-        print(f"world: zenoh: {exc}", file=sys.stderr)
+        print(f"world: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
         return 1
     return 0
 
