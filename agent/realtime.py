@@ -34,10 +34,11 @@ import numpy as np
 
 from agent.body import Body
 from agent.config import AgentConfig
+from agent.lifecycle import Presence
 from agent.process import AgentError
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
-from agent.wire import Codec, Estimate, Keys, Kind, Timing, WireError
+from agent.wire import WORLD_ID, Codec, Estimate, Keys, Kind, Timing, WireError
 
 
 TIMING_BATCH_S = 0.5  # steps are reported in batches of about this long: fewer messages
@@ -82,6 +83,9 @@ class RealtimeReport:
     totals: dict = field(default_factory=dict)
 
 
+TOKEN_GRACE_S = 1.0  # see agent.lifecycle.Presence: tokens of live peers flap under load
+
+
 class _Mailbox:
     """What arrived, newest first: filled by Zenoh callbacks, read by the loop under a lock."""
 
@@ -94,7 +98,19 @@ class _Mailbox:
         self.heard: set[int] = set()
         self.estimates: dict[int, Estimate] = {}
         self.world_alive = False
-        self.failure = ""
+        self.presence = Presence(TOKEN_GRACE_S)
+
+    @property
+    def failure(self) -> str:
+        """Why the agent must stop, or "": the world's token dropped and it stayed silent."""
+        with self.changed:
+            gone = self.presence.gone(time.monotonic())
+        if gone is None:
+            return ""
+        return (
+            f"agent {self.cfg.agent_id}: the world process disappeared "
+            f"(liveliness token dropped, silent for {TOKEN_GRACE_S:g} s)"
+        )
 
     def on_sense(self, key: str, payload: bytes) -> None:
         msg = self._decode(key, payload, 0)
@@ -102,6 +118,7 @@ class _Mailbox:
             return
         kind, tick, body = msg
         with self.changed:
+            self.presence.heard(WORLD_ID)
             # Only what the waiting loop acts on wakes it: not every measurement of the run.
             if kind is Kind.SENSE:
                 self.body.sensed(body, time.monotonic())
@@ -135,8 +152,9 @@ class _Mailbox:
         with self.changed:
             if alive:
                 self.world_alive = True
+                self.presence.heard(WORLD_ID)
             elif self.world_alive:
-                self.failure = f"agent {self.cfg.agent_id}: the world process disappeared (liveliness token dropped)"
+                self.presence.dropped(WORLD_ID, time.monotonic())
             self.changed.notify_all()
 
     def _decode(self, key: str, payload: bytes, expected_sender: int):

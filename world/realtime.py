@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.lifecycle import Presence
 from agent.transport import Transport
 from agent.wire import Codec, Command, Keys, Kind, Timing, WireError
 from world.kinematics import clamp_inputs
@@ -98,6 +99,9 @@ def realtime_agent_config(scenario: Scenario, agent_id: int, run_id: str):
     return dataclasses.replace(scenario.agent_config(agent_id, run_id), dt=1.0 / scenario.realtime.control_hz)
 
 
+TOKEN_GRACE_S = 1.0  # see agent.lifecycle.Presence: tokens of live peers flap under load
+
+
 class _Inbox:
     """What agents sent the world, filled by Zenoh callbacks."""
 
@@ -109,8 +113,17 @@ class _Inbox:
         self.reports: dict[int, dict] = {}
         self.rejected: Counter = Counter()
         self.alive: set[int] = set()
-        self.failure = ""
+        self.presence = Presence(TOKEN_GRACE_S)
         self.over = False  # after STOP, agents leaving is the end of the run, not a failure
+
+    @property
+    def failure(self) -> str:
+        """Why the run must stop, or "": an agent whose token dropped and that stayed silent."""
+        with self.changed:
+            gone = None if self.over else self.presence.gone(time.monotonic())
+        if gone is None:
+            return ""
+        return f"agent {gone} disappeared (liveliness token dropped, silent for {TOKEN_GRACE_S:g} s)"
 
     def on_command(self, agent: int):
         def deliver(key: str, payload: bytes) -> None:
@@ -125,6 +138,8 @@ class _Inbox:
                 with self.changed:
                     self.rejected["sender"] += 1
                 return
+            with self.changed:
+                self.presence.heard(agent)
             if kind is Kind.COMMAND:
                 self.hold.update(agent - 1, body, now)
                 return
@@ -145,10 +160,10 @@ class _Inbox:
         with self.changed:
             if alive:
                 self.alive.add(agent)
+                self.presence.heard(agent)
             elif agent in self.alive:
                 self.alive.discard(agent)
-                if not (self.over or self.failure):
-                    self.failure = f"agent {agent} disappeared (liveliness token dropped)"
+                self.presence.dropped(agent, time.monotonic())
                 self.changed.notify_all()
 
     def await_departures(self, timeout_s: float) -> None:
