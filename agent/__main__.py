@@ -20,7 +20,7 @@ from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
-from agent.transport import ZenohTransport, zenoh_config, zenoh_error_line
+from agent.transport import ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -39,10 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--wheel-radius", type=float, default=None, help="diffdrive: m (overrides the preset)")
     parser.add_argument("--axle-length", type=float, default=None, help="diffdrive: m (overrides the preset)")
     parser.add_argument("--max-wheel", type=float, default=None, help="diffdrive: rad/s (overrides the preset)")
-    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
-    parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
-    parser.add_argument("--mode", default=None, choices=["peer", "client"], help="default: the config file's, else peer")
-    parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
+    add_zenoh_arguments(parser, ("peer", "client"), connect=[])
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     parser.add_argument("--faults", default=None, help="the run's fault plan TOML (with its seed)")
     parser.add_argument("--best-effort", action="store_true", help="best-effort publishers (lossy UDP links)")
@@ -85,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         if fault_plan.seed is None:
             print(f"{name}: {args.faults}: faults.seed: missing (the launcher writes it)", file=sys.stderr)
             return 2
-    conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    conf = zenoh_config_from_args(args)
     # A robot may boot before its router, and a TLS handshake on a loaded host can fail
     # once: keep connecting for as long as the agent waits for a world.
     conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))

@@ -56,6 +56,22 @@ def zenoh_config(
     return conf
 
 
+def add_zenoh_arguments(
+    parser, modes: tuple[str, ...], *, listen: list[str] | None = None, connect: list[str] | None = None
+) -> None:
+    """The Zenoh options every process entry point takes (``--connect``, ``--listen``,
+    ``--mode``, ``--zenoh-config``); ``listen``/``connect`` are the defaults (None: Zenoh's)."""
+    parser.add_argument("--connect", action="append", default=connect, help="Zenoh endpoint to connect to")
+    parser.add_argument("--listen", action="append", default=listen, help="Zenoh endpoint to listen on")
+    parser.add_argument("--mode", default=None, choices=list(modes), help="default: the config file's, else peer")
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
+
+
+def zenoh_config_from_args(args) -> zenoh.Config:
+    """The config of the options :func:`add_zenoh_arguments` declared."""
+    return zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+
+
 def zenoh_error_line(exc: Exception) -> str:
     """A Zenoh error as one readable line: without the Rust source locations it carries."""
     text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc))

@@ -10,9 +10,10 @@ import pytest
 from world.scenario import Scenario, _replace, load_scenario
 
 
-def project_processes() -> list[str]:
-    """Command lines of live agent/world processes started by this test session."""
-    me = str(os.getpid())
+def project_processes(parent: int | None = None) -> list[str]:
+    """``"pid: command line"`` of live processes started with ``--parent-pid parent``
+    (default: this test session), i.e. the children of a launcher that is still counted."""
+    wanted = [str(os.getpid() if parent is None else parent)]
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -22,9 +23,14 @@ def project_processes() -> list[str]:
         except OSError:
             continue
         words = [a.decode(errors="replace") for a in args if a]
-        if "--parent-pid" in words and words[words.index("--parent-pid") + 1 :][:1] == [me]:
+        if "--parent-pid" in words and words[words.index("--parent-pid") + 1 :][:1] == wanted:
             found.append(f"{entry.name}: {' '.join(words)}")
     return found
+
+
+def children_of(parent: int) -> list[int]:
+    """Pids of the live processes a launcher with pid ``parent`` started."""
+    return [int(line.split(":", 1)[0]) for line in project_processes(parent)]
 
 
 @pytest.fixture(scope="session", autouse=True)

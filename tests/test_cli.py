@@ -10,7 +10,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from tests.conftest import project_processes
+from tests.conftest import children_of, project_processes
 from tools.cli import app
 
 runner = CliRunner()
@@ -54,19 +54,6 @@ def test_real_subprocess_run_and_reference(tmp_path):
     assert proc.returncode == 0, proc.stderr
     a, b = json.loads((out / "metrics.json").read_text()), json.loads((ref / "metrics.json").read_text())
     assert a["final_max_abs_distance_error_m"] == b["final_max_abs_distance_error_m"]
-
-
-def children_of(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                words = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"--parent-pid" in words and words[words.index(b"--parent-pid") + 1] == str(pid).encode():
-                found.append(int(entry.name))
-    return found
 
 
 def test_ctrl_c_ends_every_process(tmp_path):

@@ -155,7 +155,8 @@ def test_sigterm_to_the_launcher_leaves_nothing(tmp_path):
     import sys
     import time
 
-    from tests.test_cli import SHORT, ZFLOCK, children_of
+    from tests.conftest import children_of
+    from tests.test_cli import SHORT, ZFLOCK
 
     long_run = tmp_path / "long.toml"
     long_run.write_text(SHORT.read_text().replace("duration = 2.0", "duration = 600.0"))

@@ -11,7 +11,7 @@ import zenoh
 
 from agent.faults import FaultPlanError, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import zenoh_config, zenoh_error_line
+from agent.transport import add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
 from agent.wire import POSE_FEED_KEY
 from world.process import WorldError
 from world.scenario import CLOCKS, ScenarioError, load_scenario
@@ -28,10 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--faults", default=None, help="fault plan TOML (replaces the scenario's own)")
     parser.add_argument("--out", default=None, help="run folder (default runs/<name>-<run id>)")
     parser.add_argument("--run-id", default=None, help="default: a new one")
-    parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
-    parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
-    parser.add_argument("--mode", default=None, choices=["peer", "client", "router"], help="default: the config file's, else peer")
-    parser.add_argument("--zenoh-config", default=None)
+    add_zenoh_arguments(parser, ("peer", "client", "router"), listen=[])
     parser.add_argument("--clock", default=None, choices=CLOCKS, help="override the scenario's clock")
     parser.add_argument(
         "--tracker", nargs="?", const=POSE_FEED_KEY, default=None, metavar="KEY",
@@ -61,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     run_id = args.run_id or new_run_id()
     out = Path(args.out or f"runs/{scenario.name}-{run_id}")
     print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
-    conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    conf = zenoh_config_from_args(args)
     # A router may start after the world, and a TLS handshake on a loaded host can fail once.
     conf.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
     try:

@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import Transport, ZenohTransport, zenoh_config
+from agent.transport import Transport, ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
 from agent.wire import POSE_FEED_KEY, Codec, Keys, Kind, PoseFrame, WireError, decode_pose_frame, encode_pose_frame
 from world.kinematics import clamp_inputs, unicycle_step
 from world.process import WorldError
@@ -157,10 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--key", default=POSE_FEED_KEY, help="pose feed key expression")
     parser.add_argument("--rate", type=float, default=120.0, help="Hz")
     parser.add_argument("--noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("POS_M", "HEADING_RAD"))
-    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
-    parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on")
-    parser.add_argument("--mode", default=None, choices=["peer", "client"], help="default: the config file's, else peer")
-    parser.add_argument("--zenoh-config", default=None)
+    add_zenoh_arguments(parser, ("peer", "client"), connect=[])
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     args = parser.parse_args(argv)
     end_on_signals()
@@ -172,14 +169,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
-    conf = zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    conf = zenoh_config_from_args(args)
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:
             run_pose_feed(scenario, transport, args.run_id, key=args.key, rate_hz=args.rate, noise_std=tuple(args.noise))
     except SystemExit:
         return 0
     except zenoh.ZError as exc:
-        print(f"pose feed: zenoh: {exc}", file=sys.stderr)
+        print(f"pose feed: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
         return 1
     return 0
 
