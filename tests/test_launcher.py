@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import project_processes, shortened
-from tools.launcher import launch_run
+from tools.launcher import _ephemeral_start, free_port, launch_run
 from tools.reference import run_reference
 from world.scenario import load_scenario, parse_scenario, scenario_to_toml
 
@@ -29,6 +29,16 @@ def run_both(scenario, tmp_path, source=None):
     assert dist.ok, dist.failure
     run_reference(scenario, tmp_path / "ref")
     return dist
+
+
+def test_free_port_is_bindable_and_below_the_ephemeral_range():
+    """The kernel never gives a port below its ephemeral range to a bind(0) elsewhere."""
+    import socket
+
+    ports = {free_port() for _ in range(20)}
+    assert all(10000 <= p < _ephemeral_start() for p in ports)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", ports.pop()))
 
 
 def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):

@@ -58,10 +58,30 @@ class RunResult:
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that is free right now, below the kernel's ephemeral range.
+
+    A port the kernel hands out for ``bind(0)`` could be handed out again to any process
+    (e.g. an agent of a concurrent run listening on port 0) before the world binds it; a
+    port below the ephemeral range is never handed out that way."""
+    low = _ephemeral_start()
+    for _ in range(200):
+        port = 10000 + secrets.randbelow(low - 10000)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free TCP port on 127.0.0.1 between 10000 and {low}")
+
+
+def _ephemeral_start() -> int:
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    # An ephemeral range that starts very low leaves no room below it: fall back to any port.
+    return low if low > 20000 else 65535
 
 
 def new_run_id() -> str:
