@@ -32,6 +32,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--wait", type=float, default=120.0, help="with --id: seconds to wait for a world")
     parser.add_argument("--clock", default="lockstep", choices=["lockstep", "realtime"], help="with --config")
     parser.add_argument("--watchdog-s", type=float, default=None, help="measurement/command age bound (0.1 s)")
+    parser.add_argument("--silence-s", type=float, default=None, help="realtime: silence that means frozen (0.25 s)")
     parser.add_argument("--body", default="sim", choices=["sim", "diffdrive"], help="where (v, w) go (realtime)")
     parser.add_argument("--serial", default=None, help="diffdrive: serial device of the motor board")
     parser.add_argument("--baud", type=int, default=115200)
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     end_on_signals()
     die_with_parent(args.parent_pid)
     name = f"agent {args.id}" if args.id is not None else "agent"
-    cfg, clock, watchdog_s = None, args.clock, args.watchdog_s
+    cfg, clock, watchdog_s, silence_s = None, args.clock, args.watchdog_s, args.silence_s
     if args.config is not None:
         try:
             cfg = AgentConfig.load(args.config)
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 plan = fetch_plan(session, args.id, args.run_id, args.wait)
                 cfg, clock = plan["agent"], plan["clock"]
                 watchdog_s = watchdog_s or plan["watchdog_s"]
+                silence_s = silence_s or plan.get("silence_s")
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)
             with ZenohTransport(session, reliable=not args.best_effort) as transport:
@@ -104,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
                     summary = {"ticks": report.ticks, "repeated": report.repeated}
                 else:
                     body, lockstep_cpu = _body(args), None
-                    report = run_realtime_agent(cfg, transport, body, watchdog_s=watchdog_s or 0.1)
+                    report = run_realtime_agent(
+                        cfg, transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25
+                    )
                     summary = {"steps": report.steps, "realtime": report.totals}
                 usage = process_usage()
     except (AgentError, FetchError) as exc:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import os
 import resource
+import sys
 import threading
 import time
 from collections import Counter
@@ -34,9 +35,9 @@ import numpy as np
 
 from agent.body import Body
 from agent.config import AgentConfig
-from agent.lifecycle import Presence
+from agent.liveness import LivenessEvent, PeerWatch
 from agent.process import AgentError
-from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.step import agent_step, initial_state, outgoing_estimate, rejoined_state
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Estimate, Keys, Kind, Timing, WireError
 
@@ -83,13 +84,17 @@ class RealtimeReport:
     totals: dict = field(default_factory=dict)
 
 
-TOKEN_GRACE_S = 1.0  # see agent.lifecycle.Presence: tokens of live peers flap under load
+WORLD_GONE_EXIT_S = 3.0  # the agent leaves when the world's token is gone and it is this long silent
+REJOIN_WAIT_S = 1.0  # a replacement waits at most this long for its neighbours' estimates
 
 
 class _Mailbox:
     """What arrived, newest first: filled by Zenoh callbacks, read by the loop under a lock."""
 
-    def __init__(self, cfg: AgentConfig, codec: Codec, keys: Keys, body: Body, report: RealtimeReport):
+    def __init__(
+        self, cfg: AgentConfig, codec: Codec, keys: Keys, body: Body, report: RealtimeReport,
+        watchdog_s: float, silence_s: float,
+    ):
         self.cfg, self.codec, self.body, self.report = cfg, codec, body, report
         self.sense_key = keys.sense(cfg.agent_id)
         self.changed = threading.Condition()
@@ -98,19 +103,39 @@ class _Mailbox:
         self.heard: set[int] = set()
         self.estimates: dict[int, Estimate] = {}
         self.world_alive = False
-        self.presence = Presence(TOKEN_GRACE_S)
+        # The world is lost (robot halted) after the watchdog bound; neighbours after silence_s.
+        self.world = PeerWatch([WORLD_ID], cfg.dt, watchdog_s)
+        self.neighbours = PeerWatch(cfg.neighbours, cfg.dt, silence_s)
+        self._told = [0, 0]
 
     @property
     def failure(self) -> str:
         """Why the agent must stop, or "": the world's token dropped and it stayed silent."""
         with self.changed:
-            gone = self.presence.gone(time.monotonic())
-        if gone is None:
+            dropped = WORLD_ID in self.world.dropped
+            silent = time.monotonic() - self.world.last[WORLD_ID]
+        if not dropped or silent < WORLD_GONE_EXIT_S:
             return ""
         return (
-            f"agent {self.cfg.agent_id}: the world process disappeared "
-            f"(liveliness token dropped, silent for {TOKEN_GRACE_S:g} s)"
+            f"agent {self.cfg.agent_id}: the world is gone (liveliness token dropped, silent for "
+            f"{WORLD_GONE_EXIT_S:g} s): robot halted, leaving"
         )
+
+    def liveness(self, now: float) -> list[LivenessEvent]:
+        """Check both watches (caller holds the lock); log and return the new events."""
+        self.world.check(now)
+        self.neighbours.check(now)
+        new = []
+        for n, (watch, name) in enumerate(((self.world, "the world"), (self.neighbours, "neighbour"))):
+            for e in watch.events[self._told[n]:]:
+                who = name if e.peer == WORLD_ID else f"{name} {e.peer}"
+                print(f"agent {self.cfg.agent_id}: {e.line(who)}", file=sys.stderr, flush=True)
+                new.append(e)
+            self._told[n] = len(watch.events)
+        return new
+
+    def next_check(self, now: float) -> float:
+        return min(self.world.next_check(now), self.neighbours.next_check(now))
 
     def on_sense(self, key: str, payload: bytes) -> None:
         msg = self._decode(key, payload, 0)
@@ -118,7 +143,7 @@ class _Mailbox:
             return
         kind, tick, body = msg
         with self.changed:
-            self.presence.heard(WORLD_ID)
+            self.world.heard(WORLD_ID, time.monotonic())
             # Only what the waiting loop acts on wakes it: not every measurement of the run.
             if kind is Kind.SENSE:
                 self.body.sensed(body, time.monotonic())
@@ -140,6 +165,9 @@ class _Mailbox:
                 return
             kind, tick, body = msg
             with self.changed:
+                if kind is Kind.ESTIMATE:
+                    # Only estimates prove a neighbour's loop runs (HELLO is sent before it does).
+                    self.neighbours.heard(j, time.monotonic())
                 if kind is Kind.ESTIMATE and (j not in self.estimates or tick >= self.estimates[j].tick):
                     self.estimates[j] = body
                 if kind in (Kind.HELLO, Kind.ESTIMATE) and j not in self.heard:
@@ -152,10 +180,15 @@ class _Mailbox:
         with self.changed:
             if alive:
                 self.world_alive = True
-                self.presence.heard(WORLD_ID)
+                self.world.token(WORLD_ID, True, time.monotonic())
             elif self.world_alive:
-                self.presence.dropped(WORLD_ID, time.monotonic())
+                self.world.token(WORLD_ID, False, time.monotonic())
             self.changed.notify_all()
+
+    def on_agent_token(self, key: str, alive: bool) -> None:
+        with self.changed:
+            self.neighbours.token(int(key.rsplit("/", 1)[1]), alive, time.monotonic())
+            self.changed.notify_all()  # the loop re-plans its next liveness check
 
     def _decode(self, key: str, payload: bytes, expected_sender: int):
         with self.changed:
@@ -179,6 +212,7 @@ def run_realtime_agent(
     body: Body,
     *,
     watchdog_s: float = 0.1,
+    silence_s: float = 0.25,
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
 ) -> RealtimeReport:
@@ -192,6 +226,14 @@ def run_realtime_agent(
         Where measurements come from and commands go (attached here to the command key).
     watchdog_s : float
         The loop halts the body instead of stepping when its newest measurement is older, s.
+    silence_s : float
+        A neighbour not heard for longer is frozen: left out of the sums until heard again, s.
+
+    A neighbour whose token drops and that is silent for 1.2 control periods has crashed
+    (see agent.liveness) and is left out the same way. A world that crashed halts the
+    robot at once; the agent leaves (AgentError) ``WORLD_GONE_EXIT_S`` after its last
+    message. An agent that starts while the run is going (no PROBE: a replacement of one
+    that crashed) joins it, its observer started from its neighbours' estimates.
 
     Raises AgentError when the run cannot start or the world disappears.
     """
@@ -199,11 +241,12 @@ def run_realtime_agent(
     codec = Codec(cfg.run_id, cfg.n_estimates)
     me, neighbours = cfg.agent_id, cfg.neighbours
     report = RealtimeReport(me)
-    box = _Mailbox(cfg, codec, keys, body, report)
+    box = _Mailbox(cfg, codec, keys, body, report, watchdog_s, silence_s)
     transport.subscribe(keys.sense(me), box.on_sense)
     for j in neighbours:
         transport.subscribe(keys.estimate(j), box.on_estimate(j))
     transport.watch_tokens(keys.alive_world(), box.on_world_token)
+    transport.watch_tokens(keys.alive_agents(), box.on_agent_token)
     send_estimate = transport.publisher(keys.estimate(me))
     send_command = transport.publisher(keys.command(me))
     body.attach(lambda command: send_command(codec.command(command)))
@@ -235,8 +278,15 @@ def run_realtime_agent(
             if not (box.started or report.stop_reason or box.failure):
                 box.changed.wait(retry_s)
 
-    first, _ = body.newest()
-    state = initial_state(cfg, first)
+    if box.probed:
+        first, _ = body.newest()
+        state = initial_state(cfg, first)
+    else:
+        first, state = _join_running(cfg, box, body, os.getpid())
+        send_command(ready)  # the world learns the replacement's pid
+    with box.changed:
+        box.world.start(time.monotonic())
+        box.neighbours.start(time.monotonic())
     # The initial estimate counts as computed from the first measurement (tick + 1 convention).
     send_estimate(codec.estimate(outgoing_estimate(cfg, state, first.tick + 1)))
 
@@ -252,40 +302,40 @@ def run_realtime_agent(
     while True:
         with box.changed:
             while not (report.stop_reason or box.failure):
-                remaining = next_deadline - time.monotonic()
+                now = time.monotonic()
+                box.liveness(now)
+                remaining = next_deadline - now
                 if remaining <= 0:
                     break
-                box.changed.wait(remaining)
+                box.changed.wait(min(remaining, box.next_check(now) - now + 1e-4))
             if box.failure:
                 body.halt()
                 raise AgentError(box.failure)
             if report.stop_reason:
                 break
+            present = np.array([not box.neighbours.lost(j) for j in neighbours], dtype=bool)
             received = [box.estimates.get(j) for j in neighbours]
+            world_lost = box.world.lost(WORLD_ID)
         start = time.monotonic()
         sensing, arrival = body.newest()
-        if start - arrival > watchdog_s or any(e is None for e in received):
-            # A stale measurement halts the robot; so does a neighbour not heard yet (only
-            # possible in the first periods): there is nothing sound to compute from.
+        if world_lost or start - arrival > watchdog_s or any(e is None for e, p in zip(received, present) if p):
+            # A stale measurement (or a world gone) halts the robot; so does a neighbour not
+            # heard yet (only possible in the first periods): nothing sound to compute from.
             body.halt()
             halts += 1
             compute, sensing_tick, ages = 0.0, -1, [0] * len(neighbours)
         else:
             t0, c0 = time.perf_counter(), time.thread_time()
-            result = agent_step(
-                cfg,
-                state,
-                sensing,
-                np.stack([e.estimates for e in received]),
-                np.stack([e.velocity for e in received]),
-            )
+            nbr_est, nbr_vel = _neighbour_arrays(cfg, received)
+            keep = None if present.all() else present
+            result = agent_step(cfg, state, sensing, nbr_est, nbr_vel, observed=keep, present=keep)
             compute = time.perf_counter() - t0
             step_cpu += time.thread_time() - c0
             send_estimate(codec.estimate(result.estimate))
             body.drive(result.command)
             state = result.state
             sensing_tick = sensing.tick
-            ages = [sensing.tick - (e.tick - 1) for e in received]
+            ages = [sensing.tick - (e.tick - 1) if e is not None else -1 for e in received]
         period_s = 0.0 if previous_start is None else start - previous_start
         if batch.add(step, period_s, start - next_deadline, compute, sensing_tick, ages):
             send_command(codec.timing(batch.flush()))
@@ -314,6 +364,41 @@ def run_realtime_agent(
         "step_cpu_us": 1e6 * step_cpu / max(step - halts, 1),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "rejected": dict(report.rejected),
+        "liveness": [e.to_dict() for e in box.neighbours.events],
     }
     send_command(codec.report(me, report.totals))
     return report
+
+
+def _neighbour_arrays(cfg: AgentConfig, received: list[Estimate | None]) -> tuple[np.ndarray, np.ndarray]:
+    """(m, K, 2) estimates and (m, 2) velocities; zeros for neighbours never heard (left out)."""
+    est = np.zeros((len(received), cfg.n_estimates, 2))
+    vel = np.zeros((len(received), 2))
+    for row, e in enumerate(received):
+        if e is not None:
+            est[row], vel[row] = e.estimates, e.velocity
+    return est, vel
+
+
+def _join_running(cfg: AgentConfig, box: _Mailbox, body: Body, pid: int):
+    """(first measurement, state) of an agent joining a run already going.
+
+    Waits up to ``REJOIN_WAIT_S`` for an estimate of every neighbour (they send one each
+    period) and starts the observer from those that came (agent.step.rejoined_state)."""
+    deadline = time.monotonic() + REJOIN_WAIT_S
+    with box.changed:
+        # Polled: a neighbour's estimates after its first do not wake the waiting loop.
+        while not all(j in box.estimates for j in cfg.neighbours) and time.monotonic() < deadline:
+            box.changed.wait(cfg.dt / 4)
+        received = [box.estimates.get(j) for j in cfg.neighbours]
+    first, _ = body.newest()
+    heard = np.array([e is not None for e in received], dtype=bool)
+    state = rejoined_state(cfg, first, _neighbour_arrays(cfg, received)[0], heard)
+    from_whom = [j for j, h in zip(cfg.neighbours, heard) if h]
+    print(
+        f"agent {cfg.agent_id}: joined the running run at world tick {first.tick} (pid {pid}); "
+        f"observer started from neighbours {from_whom}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return first, state

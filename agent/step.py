@@ -77,6 +77,33 @@ def initial_state(cfg: AgentConfig, first: Sensing) -> AgentState:
     return AgentState(estimates=estimates, velocity=np.zeros(2))
 
 
+def rejoined_state(
+    cfg: AgentConfig, sensing: Sensing, neighbour_estimates: np.ndarray, heard: np.ndarray
+) -> AgentState:
+    """State of an agent that joins a run already going (a replacement process).
+
+    Its observer starts at the mean of its neighbours' estimates, each turned from its
+    sender's working frame into this agent's (as in :func:`agent_step`). Every estimated
+    quantity is one vector shared by the whole network (v0; v_T and e_T = p_T - p_n, the
+    leader's), so rotating is all it takes: no estimate is relative to its estimator's
+    position. A target leader measures its references and starts as at tick 0.
+
+    Parameters
+    ----------
+    sensing : Sensing
+        The measurement the agent starts from.
+    neighbour_estimates : (m, K, 2)
+        The neighbours' newest estimates, senders' frames.
+    heard : (m,) bool
+        Neighbours whose row holds an estimate (the others' rows are ignored); with none
+        heard the agent starts from its configured initial estimates.
+    """
+    if cfg.is_target_leader or not heard.any():
+        return initial_state(cfg, sensing)
+    mine = _from_neighbours(cfg, sensing, neighbour_estimates)[heard].mean(axis=0)
+    return AgentState(estimates=mine, velocity=np.zeros(2))
+
+
 def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimate:
     """The estimate message of ``state`` for ``tick`` (used for the initial round)."""
     return Estimate(sender=cfg.agent_id, tick=tick, estimates=state.estimates, velocity=state.velocity)
@@ -112,6 +139,7 @@ def agent_step(
     neighbour_estimates: np.ndarray,
     neighbour_velocities: np.ndarray,
     observed: np.ndarray | None = None,
+    present: np.ndarray | None = None,
 ) -> StepResult:
     """Compute one tick.
 
@@ -129,6 +157,9 @@ def agent_step(
     observed : (m,) bool, optional
         Neighbours whose estimates enter the observer sum (default: all); the others'
         rows of ``neighbour_estimates`` are ignored (nothing fresh was delivered).
+    present : (m,) bool, optional
+        Neighbours kept in the formation sums (default: all); the others (crashed or frozen
+        robots, held still by the world) are left out of the formation term and its rate.
 
     Returns
     -------
@@ -140,6 +171,7 @@ def agent_step(
     heading = _own_heading(cfg, sensing)
     p_ij = -_working_vectors(cfg, sensing, sensing.rel_positions)
     z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances))
+    keep = slice(None) if present is None else present
     nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
     if observed is not None:
         nbr_est = nbr_est[observed]
@@ -160,7 +192,7 @@ def agent_step(
         v_t, e_t = refs
         u = g.k_t * e_t + v_t
     else:
-        u = laws.formation_term(p_ij, z, g.k_a) + _estimate_feedthrough(cfg, est)
+        u = laws.formation_term(p_ij[keep], z[keep], g.k_a) + _estimate_feedthrough(cfg, est)
 
     theta_tilde = laws.heading_error(u, heading)
     v = laws.clamp(laws.speed(u, theta_tilde), cfg.v_max)
@@ -173,7 +205,9 @@ def agent_step(
         if leader:
             u_dot = ref_rates[0] + g.k_t * ref_rates[1]
         else:
-            u_dot = laws.formation_term_rate(p_ij, z, g.k_a, own_velocity, nbr_vel) + _estimate_feedthrough(
+            u_dot = laws.formation_term_rate(
+                p_ij[keep], z[keep], g.k_a, own_velocity, nbr_vel[keep]
+            ) + _estimate_feedthrough(
                 cfg, est_rate
             )
         theta_d_rate = laws.theta_d_rate_paper(u, u_dot)

@@ -24,6 +24,7 @@ from typing import Callable
 import zenoh
 
 from agent.faults import plan_to_toml
+from agent.realtime import WORLD_GONE_EXIT_S
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
 from world.realtime import realtime_agent_config
@@ -137,6 +138,7 @@ def launch_run(
         return child
 
     failure = ""
+    exits: list[dict] = []  # realtime: agents that exited while the run went on
     statuses: queue.SimpleQueue = queue.SimpleQueue()
     # The plan goes to every process with its seed made explicit (agents do not know the
     # scenario's seed); the world gets it too, so a --faults plan replaces the scenario's.
@@ -158,7 +160,12 @@ def launch_run(
             servers.append(spawn("pose feed", ["-m", "world.tracker", "--scenario", scenario_source, "--seed",
                                                str(scenario.seed), "--run-id", run_id, "--connect", world_ep]))
         realtime = scenario.clock == "realtime"
-        clock_args = ["--clock", "realtime", "--watchdog-s", str(scenario.realtime.watchdog_s)] if realtime else []
+        rates = scenario.realtime
+        clock_args = (
+            ["--clock", "realtime", "--watchdog-s", str(rates.watchdog_s), "--silence-s", str(rates.silence_s)]
+            if realtime
+            else []
+        )
         for i in range(1, scenario.n + 1):
             cfg_path = out / "agents" / f"agent_{i}.json"
             (realtime_agent_config(scenario, i, run_id) if realtime else scenario.agent_config(i, run_id)).save(cfg_path)
@@ -170,32 +177,44 @@ def launch_run(
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
-            failure = _supervise(children, world, statuses, codec, on_status, servers)
+            failure = _supervise(children, world, statuses, codec, on_status, servers, exits if realtime else None)
+            if realtime and world.popen.poll() not in (None, 0):
+                _let_agents_leave(children, servers, exits)
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C): every process of the run was ended"
     finally:
         _end_all(children)
     wall = time.perf_counter() - start
-    return _finish(out, scenario, children, failure, wall)
+    return _finish(out, scenario, children, failure, wall, exits)
 
 
-def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=()) -> str:
+def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), exits=None) -> str:
     """Wait for the world to finish and the agents to exit; '' or what went wrong.
 
-    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure. ``servers``
-    (a router, a pose feed) serve the run until they are ended: any exit of theirs before
-    the run's end is a failure, and the run is over without them."""
+    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except
+    with ``exits`` (a list; realtime runs): once the run goes (the world's first STATUS),
+    robots keep going without a lost agent (the world holds its robot still), so its exit
+    is appended to ``exits`` instead. ``servers`` (a router, a pose feed) serve the run
+    until they are ended: any exit of theirs before the run's end is a failure, and the run
+    is over without them."""
     world_done_at = None
+    going = False
     while True:
         try:
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
+            going = going or kind is Kind.STATUS
             if kind is Kind.STATUS and on_status is not None:
                 on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
             pass
         for child in children:
             rc = child.popen.poll()
+            survivable = exits is not None and going and child is not world and child not in servers
+            if rc is not None and rc != 0 and survivable:
+                if all(e["pid"] != child.popen.pid for e in exits):
+                    exits.append(_exit_record(child))
+                continue
             if rc is not None and (rc != 0 or child in servers):
                 detail = child.last_error_line()
                 return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
@@ -206,6 +225,33 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
                 late = [c.role for c in children if c.popen.poll() is None and c not in servers]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
+
+
+def _exit_record(child: Child) -> dict:
+    """How an agent left a realtime run that went on: exit code and its last log line."""
+    return {
+        "role": child.role,
+        "pid": child.popen.pid,
+        "exit_code": child.popen.returncode,
+        "noticed_wall": time.time(),
+        "last_line": child.last_error_line(),
+    }
+
+
+def _let_agents_leave(children: list[Child], servers, exits: list[dict]) -> None:
+    """After the world of a realtime run died: give the agents the time they take to halt
+    their robots and leave by themselves (agent.realtime.WORLD_GONE_EXIT_S, plus a grace),
+    recording how each left; whoever is still running then is ended by the caller."""
+    deadline = time.monotonic() + WORLD_GONE_EXIT_S + TERM_GRACE_S
+    for c in children:
+        if not c.role.startswith("agent ") or c in servers:
+            continue
+        try:
+            c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            continue
+        if all(e["pid"] != c.popen.pid for e in exits):
+            exits.append(_exit_record(c) | {"after_world_loss": True})
 
 
 def process_health(children: list[Child]) -> dict[str, str]:
@@ -234,7 +280,9 @@ def _signal_group(popen: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float) -> RunResult:
+def _finish(
+    out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float, exits: list[dict] = ()
+) -> RunResult:
     path = out / "metrics.json"
     metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
     cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p}
@@ -257,6 +305,8 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
     metrics["wall_s"] = wall
     metrics["speedup_over_realtime"] = scenario.duration / wall
     metrics["clock"] = scenario.clock
+    if exits:
+        metrics["agent_exits"] = list(exits)
     if failure:
         metrics["status"] = "failed"
         metrics["failure"] = failure

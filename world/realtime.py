@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 import threading
 import time
 from collections import Counter
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.lifecycle import Presence
+from agent.liveness import PeerWatch
 from agent.transport import Transport
 from agent.wire import Codec, Command, Keys, Kind, Timing, WireError
 from world.kinematics import clamp_inputs
@@ -105,8 +107,10 @@ TOKEN_GRACE_S = 1.0  # see agent.lifecycle.Presence: tokens of live peers flap u
 class _Inbox:
     """What agents sent the world, filled by Zenoh callbacks."""
 
-    def __init__(self, n: int, codec: Codec, hold: CommandHold):
-        self.codec, self.hold = codec, hold
+    def __init__(self, n: int, codec: Codec, hold: CommandHold, watch: PeerWatch):
+        self.codec, self.hold, self.watch = codec, hold, watch
+        self.joined: list[dict] = []  # READY after the start: a replacement process joined
+        self.event_ticks: list[int] = []  # the world tick at which each liveness event took effect
         self.changed = threading.Condition()
         self.ready: dict[int, int] = {}
         self.timings: dict[int, list[Timing]] = {i: [] for i in range(1, n + 1)}
@@ -118,9 +122,10 @@ class _Inbox:
 
     @property
     def failure(self) -> str:
-        """Why the run must stop, or "": an agent whose token dropped and that stayed silent."""
+        """Why the run must stop, or "": before the start, an agent whose token dropped and
+        that stayed silent (once the run goes, a lost agent is held still, see liveness)."""
         with self.changed:
-            gone = None if self.over else self.presence.gone(time.monotonic())
+            gone = None if self.over or self.watch.watching else self.presence.gone(time.monotonic())
         if gone is None:
             return ""
         return f"agent {gone} disappeared (liveliness token dropped, silent for {TOKEN_GRACE_S:g} s)"
@@ -140,6 +145,7 @@ class _Inbox:
                 return
             with self.changed:
                 self.presence.heard(agent)
+                self.watch.heard(agent, now)
             if kind is Kind.COMMAND:
                 self.hold.update(agent - 1, body, now)
                 return
@@ -147,6 +153,8 @@ class _Inbox:
                 if kind is Kind.TIMING:
                     self.timings[agent].append(body)
                 elif kind is Kind.READY:
+                    if self.watch.watching and self.ready.get(agent) != body:  # not a late repeat
+                        self.joined.append({"agent": agent, "pid": body, "wall": time.time()})
                     self.ready[agent] = body
                     self.changed.notify_all()
                 elif kind is Kind.REPORT:
@@ -158,6 +166,7 @@ class _Inbox:
     def on_token(self, key: str, alive: bool) -> None:
         agent = int(key.rsplit("/", 1)[1])
         with self.changed:
+            self.watch.token(agent, alive, time.monotonic())
             if alive:
                 self.alive.add(agent)
                 self.presence.heard(agent)
@@ -165,6 +174,15 @@ class _Inbox:
                 self.alive.discard(agent)
                 self.presence.dropped(agent, time.monotonic())
                 self.changed.notify_all()
+
+    def lost(self, now: float, tick: int) -> np.ndarray:
+        """(N,) bool: agents crashed or frozen at ``now`` (held still from ``tick`` on); logs
+        the new events and notes the tick each one took effect. Caller holds the lock."""
+        self.watch.check(now)
+        for e in self.watch.events[len(self.event_ticks):]:
+            print(f"world: {e.line(f'agent {e.peer}')}", file=sys.stderr, flush=True)
+            self.event_ticks.append(tick)
+        return np.array([self.watch.lost(i) for i in sorted(self.watch.state)], dtype=bool)
 
     def await_departures(self, timeout_s: float) -> None:
         """Return once every agent that announced itself has left, or after ``timeout_s``.
@@ -212,7 +230,7 @@ def run_realtime_world(
     world = WorldModel(world_scenario)
     recorder = Recorder(world, out)
     hold = CommandHold(placeholder_commands(scenario), rates.watchdog_s)
-    box = _Inbox(n, codec, hold)
+    box = _Inbox(n, codec, hold, PeerWatch(agent_ids, 1.0 / rates.control_hz, rates.silence_s))
     for i in agent_ids:
         transport.subscribe(keys.command(i), box.on_command(i))
     transport.watch_tokens(keys.alive_agents(), box.on_token)
@@ -248,6 +266,8 @@ def run_realtime_world(
 
         loop_start = time.monotonic()
         last_status = previous = loop_start
+        with box.changed:
+            box.watch.start(loop_start)
         for tick in range(ticks):
             due = loop_start + tick * dt
             with box.changed:
@@ -255,6 +275,7 @@ def run_realtime_world(
                     box.changed.wait(due - time.monotonic())
                 if box.failure:
                     raise WorldError(box.failure)
+                lost = box.lost(time.monotonic(), tick)
             now = time.monotonic()
             world_period[tick], world_late[tick] = now - previous, now - due
             previous = now
@@ -269,7 +290,8 @@ def run_realtime_world(
                     if fresh_pose[i - 1]:
                         send_sense[i](codec.sense(sensing))
             commands, raw, fresh = hold.snapshot(now)
-            inputs = clamp_inputs(raw, world_scenario.v_max, world_scenario.w_max)
+            # A crashed or frozen agent's robot is held still at once, not after the watchdog.
+            inputs = clamp_inputs(raw * ~lost[:, None], world_scenario.v_max, world_scenario.w_max)
             command_age[tick] = [tick - c.tick if c.tick >= 0 else -1 for c in commands]
             recorder.record(tick, commands, inputs)
             # In tracker mode the integrated poses are only a prediction, replaced by the
@@ -320,10 +342,31 @@ def run_realtime_world(
         "observer_chatter_floor_mps": scenario.gains.alpha[0] / rates.control_hz,
         "rejected_messages": rejected,
         "realtime": section,
+        "liveness": liveness_section(rates, dt, box, reports),
         "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": box.ready[i]} for i in agent_ids],
     }
     return write_results(out, world_scenario, recorder, extra)
+
+
+def liveness_section(rates, world_dt: float, box: _Inbox, reports: dict[int, dict]) -> dict:
+    """The ``liveness`` section of metrics.json: who was lost or back, when, how fast seen.
+
+    ``world`` holds the world's events (``peer``: the agent; ``wall``: time.time() of the
+    detection; ``silent_s``: the agent's silence then; ``token_s``: since its token dropped;
+    ``t_s``: the run time, s, from which the world acted on it); ``neighbours`` each agent's
+    events about its neighbours, from its REPORT (a crashed agent sends none); ``joined``
+    the replacement processes (agent, pid)."""
+    with box.changed:
+        events = [e.to_dict() | {"t_s": k * world_dt} for e, k in zip(box.watch.events, box.event_ticks)]
+        joined = list(box.joined)
+    return {
+        "silence_s": rates.silence_s,
+        "crash_silence_s": box.watch.crash_after_s,
+        "world": events,
+        "neighbours": {str(i): r.get("liveness", []) for i, r in sorted(reports.items())},
+        "joined": joined,
+    }
 
 
 def _stats(values: np.ndarray) -> dict:

@@ -38,11 +38,14 @@ class RealtimeRates:
     control_hz : each agent's own control loop, Hz (30 Hz as on the Robotarium).
     world_hz : the world's integration and sensing rate, Hz.
     watchdog_s : a robot stops when its newest command or measurement is older, s.
+    silence_s : a process not heard for longer is taken for frozen (held still, left out
+        of its neighbours' sums until heard again), s; more than two control periods.
     """
 
     control_hz: float = 30.0
     world_hz: float = 100.0
     watchdog_s: float = 0.1
+    silence_s: float = 0.25
 
 
 class ScenarioError(ValueError):
@@ -570,7 +573,10 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         control_hz=rt.number("control_hz", RealtimeRates.control_hz, positive=True),
         world_hz=rt.number("world_hz", RealtimeRates.world_hz, positive=True),
         watchdog_s=rt.number("watchdog_s", RealtimeRates.watchdog_s, positive=True),
+        silence_s=rt.number("silence_s", RealtimeRates.silence_s, positive=True),
     )
+    if realtime.silence_s <= 2.0 / realtime.control_hz:
+        raise rt.fail("silence_s", f"{realtime.silence_s:g} s is not more than two control periods (2/control_hz)")
     rt.reject_unknown()
     top.reject_unknown()
 

@@ -21,7 +21,8 @@ from world.tracker import PoseTracker
 
 
 def agent_plan(scenario: Scenario, agent_id: int, run_id: str) -> dict:
-    """What agent ``agent_id`` is told: ``{"agent": config dict, "clock": str, "watchdog_s": s}``.
+    """What agent ``agent_id`` is told: ``{"agent": config dict, "clock": str, "watchdog_s": s,
+    "silence_s": s}``.
 
     Under the realtime clock the config's dt is the agent's control period 1/control_hz.
     """
@@ -29,7 +30,8 @@ def agent_plan(scenario: Scenario, agent_id: int, run_id: str) -> dict:
         cfg = realtime_agent_config(scenario, agent_id, run_id)
     else:
         cfg = scenario.agent_config(agent_id, run_id)
-    return {"agent": cfg.to_dict(), "clock": scenario.clock, "watchdog_s": scenario.realtime.watchdog_s}
+    rates = scenario.realtime
+    return {"agent": cfg.to_dict(), "clock": scenario.clock, "watchdog_s": rates.watchdog_s, "silence_s": rates.silence_s}
 
 
 def serve_configs(session: zenoh.Session, scenario: Scenario, run_id: str) -> list:

@@ -1,0 +1,247 @@
+"""Crashed, frozen and replaced processes of realtime runs: the rules, then real processes.
+
+The integration tests kill -9 / SIGSTOP real agent and world processes of a ``zflock run
+--clock realtime`` and print the detection latencies they measure (kill to detection, both
+on this host's wall clock).
+"""
+
+import json
+import os
+import signal
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
+from agent.step import agent_step, initial_state, rejoined_state
+from agent.wire import Sensing
+from tests.conftest import project_processes, shortened
+from tests.deploy_procs import end_all, log_tail, spawn
+from tools.launcher import launch_run
+from world.scenario import ScenarioError, load_scenario, scenario_to_toml
+
+PERIOD = 0.1
+
+
+def _watch():
+    w = PeerWatch([1, 2], PERIOD, 0.5)
+    w.start(0.0)
+    return w
+
+
+def test_a_dropped_token_is_a_crash_only_once_the_peer_is_also_silent():
+    w = PeerWatch([1], PERIOD, 0.5)
+    w.start(0.0)
+    w.heard(1, 1.0)
+    w.token(1, False, 1.01)
+    assert w.check(1.05) == [] and not w.lost(1)  # token gone, but it spoke 50 ms ago
+    assert w.next_check(1.05) == pytest.approx(1.0 + CRASH_SILENCE_PERIODS * PERIOD)
+    w.heard(1, 1.10)  # still talking: the drop was a flap
+    assert w.check(1.3) == [] and not w.lost(1)
+    w.token(1, False, 1.3)
+    (e,) = w.check(1.3)  # silent for 0.2 s > 1.2 periods: the drop is a crash at once
+    assert (e.peer, e.event) == (1, "crashed") and w.lost(1)
+    np.testing.assert_allclose([e.silent_s, e.token_s], [0.2, 0.0])
+    assert w.check(1.4) == [] and w.next_check(1.4) == float("inf")
+
+
+def test_silence_alone_is_a_freeze_and_being_heard_again_is_back():
+    w = _watch()  # started at 0: peer 1 is never heard after that
+    w.heard(2, 0.25)
+    assert w.check(0.49) == [] and w.next_check(0.49) == pytest.approx(0.5)
+    assert [(e.peer, e.event) for e in w.check(0.5)] == [(1, "frozen")]
+    assert w.check(0.74) == [] and w.next_check(0.74) == pytest.approx(0.75)
+    assert [(e.peer, e.event) for e in w.check(0.75)] == [(2, "frozen")]
+    assert w.check(0.8) == []  # reported once
+    back = w.heard(2, 1.0)
+    assert (back.event, back.silent_s) == ("back", pytest.approx(0.75)) and not w.lost(2) and w.lost(1)
+    w.token(1, False, 1.1)  # a frozen peer whose token then drops: crashed
+    assert [(e.peer, e.event, e.token_s) for e in w.check(1.1)] == [(1, "crashed", 0.0)]
+    assert [e.event for e in w.events] == ["frozen", "frozen", "back", "crashed"]
+
+
+def test_nobody_is_lost_before_the_watch_starts():
+    w = PeerWatch([1], PERIOD, 0.5)
+    w.token(1, False, 0.0)
+    assert w.check(10.0) == [] and w.next_check(10.0) == float("inf")
+
+
+def test_silence_bound_must_exceed_two_control_periods(tmp_path):
+    source = tmp_path / "s.toml"
+    source.write_text(scenario_to_toml(load_scenario("paper-flocking")) + "\n[realtime]\nsilence_s = 0.05\n")
+    with pytest.raises(ScenarioError, match=r"s.toml: realtime.silence_s: 0.05 s is not more than two control periods"):
+        load_scenario(str(source))
+
+
+def _sensing(rel_headings, rel_positions=None):
+    m = len(rel_headings)
+    positions = np.full((m, 2), 0.1) if rel_positions is None else np.array(rel_positions, dtype=float)
+    return Sensing(tick=7, t=0.07, rel_positions=positions, rel_headings=np.array(rel_headings, dtype=float), compass=0.0)
+
+
+def test_a_replacement_starts_its_observer_from_its_neighbours_estimates_in_its_own_frame(paper):
+    cfg = paper.agent_config(3, "r")  # no reference, neighbours 1, 2, 4
+    frameless = replace(cfg, compass=False)
+    v0 = np.array([0.03, 0.04])
+    # Each neighbour sends v0 in its own working frame, rotated by -(theta_j - theta_i).
+    rel = [0.5, -1.0, 2.0]
+    sent = np.stack([[v0 @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])] for a in rel])
+    heard = np.array([True, True, False])
+    sent[2] = 99.0  # not heard: ignored
+    state = rejoined_state(frameless, _sensing(rel), sent, heard)
+    np.testing.assert_allclose(state.estimates, [v0], atol=1e-12)
+    with_compass = rejoined_state(cfg, _sensing(rel), np.array([[[0.1, 0.0]], [[0.3, 0.2]], [[9.0, 9.0]]]), heard)
+    np.testing.assert_allclose(with_compass.estimates, [[0.2, 0.1]])
+    nobody = rejoined_state(cfg, _sensing(rel), sent, np.zeros(3, dtype=bool))
+    np.testing.assert_allclose(nobody.estimates, initial_state(cfg, _sensing(rel)).estimates)
+
+
+def test_a_lost_neighbour_is_left_out_of_the_formation_and_observer_sums(paper):
+    cfg = paper.agent_config(3, "r")
+    s = _sensing([0.0, 0.0, 0.0], [[0.1, 0.0], [0.0, 0.2], [-5.0, 3.0]])
+    est = np.array([[[0.01, 0.0]], [[0.02, 0.0]], [[7.0, 7.0]]])
+    vel = np.array([[0.0, 0.0], [0.0, 0.0], [4.0, 4.0]])
+    state = initial_state(cfg, s)
+    keep = np.array([True, True, False])
+    dropped = agent_step(cfg, state, s, est, vel, observed=keep, present=keep)
+    # The same as an agent that has only the two neighbours left.
+    two = replace(cfg, neighbours=cfg.neighbours[:2], distances=cfg.distances[:2])
+    s2 = replace(s, rel_positions=s.rel_positions[:2], rel_headings=s.rel_headings[:2])
+    alone = agent_step(two, state, s2, est[:2], vel[:2])
+    np.testing.assert_allclose([dropped.command.v, dropped.command.w], [alone.command.v, alone.command.w])
+    np.testing.assert_allclose(dropped.estimate.estimates, alone.estimate.estimates)
+
+
+# --- real processes ---------------------------------------------------------------------
+
+
+class _Run:
+    """``launch_run`` of a realtime scenario in a thread; the test watches and injures it."""
+
+    def __init__(self, scenario, tmp_path: Path):
+        self.source = tmp_path / "s.toml"
+        self.source.write_text(scenario_to_toml(scenario))
+        self.out = tmp_path / "run"
+        self.statuses = []
+        self.going = threading.Event()
+        self.result = None
+
+        def status(body):
+            self.statuses.append(body)
+            self.going.set()
+
+        def run():
+            self.result = launch_run(scenario, str(self.source), self.out, on_status=status)
+
+        self.thread = threading.Thread(target=run)
+        self.thread.start()
+
+    def pid(self, role: str) -> int:
+        """The pid of the run's ``world`` or ``agent I`` (the launcher's children carry
+        --parent-pid of this process)."""
+        assert self.going.wait(60), "the run never started: " + log_tail(self.out / "logs")
+        for line in project_processes():
+            pid, cmd = line.split(":", 1)
+            words = cmd.split()
+            module = words[words.index("-m") + 1]
+            name = module if module == "world" else f"agent {Path(words[words.index('--config') + 1]).stem[6:]}"
+            if name == role:
+                return int(pid)
+        raise AssertionError(f"no {role} running")
+
+    def wait_until(self, t: float, timeout_s: float = 60.0) -> None:
+        """Until the world's STATUS says run time ``t`` s was reached."""
+        deadline = time.monotonic() + timeout_s
+        while not self.statuses or self.statuses[-1]["t"] < t:
+            assert time.monotonic() < deadline and self.thread.is_alive(), "run time not reached"
+            time.sleep(0.05)  # STATUS arrives every 0.25 s in the launcher's thread
+
+    def log(self, role: str) -> str:
+        return (self.out / "logs" / f"{role.replace(' ', '_')}.log").read_text(errors="replace")
+
+    def wait_for_log(self, role: str, text: str, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while text not in self.log(role):
+            assert time.monotonic() < deadline, f"{role} never logged {text!r}: {self.log(role)[-500:]}"
+            time.sleep(0.02)  # polling a log file: there is no event to wait on
+
+    def finish(self, timeout_s: float = 120.0):
+        self.thread.join(timeout_s)
+        assert not self.thread.is_alive(), "the run did not end"
+        return self.result
+
+
+def _detections(events, peer, kind):
+    return [e for e in events if e["peer"] == peer and e["event"] == kind]
+
+
+@pytest.fixture
+def settled(paper):
+    """The paper's flocking scenario started in formation (headings along v0), realtime."""
+    poses = np.column_stack([paper.desired, np.full(paper.n, np.pi / 2)])
+    return shortened(paper, 18.0).with_poses(poses).with_clock("realtime")
+
+
+def _first(events, peer):
+    """The first event about ``peer``."""
+    return next(e for e in events if e["peer"] == peer)
+
+
+def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_the_formation(settled, tmp_path):
+    run = _Run(settled, tmp_path)
+    replacement = None
+    try:
+        run.wait_until(3.0)
+        victim = run.pid("agent 3")
+        killed = time.time()
+        os.kill(victim, signal.SIGKILL)
+        run.wait_for_log("world", "agent 3 crashed")
+        for j in (1, 2, 4):  # its neighbours
+            run.wait_for_log(f"agent {j}", "neighbour 3 crashed")
+        endpoint = json.loads((run.out / "connect.json").read_text())["connect"][0]
+        replacement = spawn(["-m", "agent", "--id", "3", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"],
+                            tmp_path / "replacement", "agent_3")
+        run.wait_for_log("world", "agent 3 back")
+        result = run.finish()
+        assert replacement.wait(30) == 0, log_tail(tmp_path / "replacement")
+    finally:
+        if replacement is not None:
+            end_all([replacement])
+        run.finish()
+    assert result.ok, result.failure + log_tail(run.out / "logs")
+    m = result.metrics
+    assert m["status"] == "ok"
+    (exit_,) = m["agent_exits"]
+    assert (exit_["role"], exit_["pid"], exit_["exit_code"]) == ("agent 3", victim, -9)
+    live = m["liveness"]
+    crash = _first(live["world"], 3)
+    # The fast rule (token + 1.2 periods of silence) saw it, not the 0.25 s freeze rule.
+    assert crash["event"] == "crashed" and crash["token_s"] is not None and crash["silent_s"] < live["silence_s"]
+    latencies = {"world": crash["wall"] - killed}
+    for j in (1, 2, 4):
+        seen = _first(live["neighbours"][str(j)], 3)
+        assert seen["event"] == "crashed" and seen["token_s"] is not None
+        latencies[f"agent {j}"] = seen["wall"] - killed
+    print("kill -9 agent 3 -> detected after", {k: f"{1e3 * v:.1f} ms" for k, v in latencies.items()})
+    assert [j["agent"] for j in live["joined"]] == [3] and live["joined"][0]["pid"] == replacement.pid
+    back = [e for e in live["world"] if e["peer"] == 3 and e["event"] == "back"]
+    assert len(back) == 1
+    report = m["realtime"]["agents"]["3"]["report"]
+    assert report is not None and report["steps"] > 0  # the replacement's REPORT
+    assert "observer started from neighbours [1, 2, 4]" in (tmp_path / "replacement" / "agent_3.log").read_text()
+
+    series = np.load(run.out / "series.npz")
+    t = series["t"]
+    gone, rejoined = crash["t_s"], back[0]["t_s"]
+    still = (t > gone + 0.02) & (t < rejoined - 0.02)
+    held = series["poses"][still, 2]
+    np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), atol=1e-12)  # agent 3 held still
+    errors = np.abs(series["distance_errors"]).max(axis=1)
+    before, after = errors[(t > gone - 1.0) & (t < gone)].max(), errors[t > t[-1] - 1.0].max()
+    print(f"max distance error: {1e3 * before:.2f} mm before the kill, {1e3 * errors[still].max():.2f} mm while "
+          f"agent 3 was gone, {1e3 * after:.2f} mm in the last second (rejoined at t = {rejoined:.2f} s)")
+    assert after < settled.tolerance, f"formation not re-acquired: {1e3 * after:.2f} mm"
