@@ -245,3 +245,73 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     print(f"max distance error: {1e3 * before:.2f} mm before the kill, {1e3 * errors[still].max():.2f} mm while "
           f"agent 3 was gone, {1e3 * after:.2f} mm in the last second (rejoined at t = {rejoined:.2f} s)")
     assert after < settled.tolerance, f"formation not re-acquired: {1e3 * after:.2f} mm"
+
+
+def test_a_frozen_agent_is_held_and_dropped_within_the_silence_bound_and_taken_back_when_it_resumes(settled, tmp_path):
+    run = _Run(shortened(settled, 8.0), tmp_path)
+    try:
+        run.wait_until(2.0)
+        victim = run.pid("agent 2")
+        os.kill(victim, signal.SIGSTOP)
+        stopped = time.time()
+        try:
+            run.wait_for_log("world", "agent 2 frozen")
+            for j in (1, 3):  # its neighbours
+                run.wait_for_log(f"agent {j}", "neighbour 2 frozen")
+            run.wait_until(run.statuses[-1]["t"] + 0.5)  # stays frozen a while: held meanwhile
+        finally:
+            os.kill(victim, signal.SIGCONT)
+        resumed = time.time()
+        run.wait_for_log("world", "agent 2 back")
+        result = run.finish()
+    finally:
+        run.finish()
+    assert result.ok, result.failure + log_tail(run.out / "logs")
+    m = result.metrics
+    assert m["status"] == "ok" and "agent_exits" not in m and m["liveness"]["joined"] == []
+    live = m["liveness"]
+    frozen, back = [e for e in live["world"] if e["peer"] == 2]
+    assert (frozen["event"], frozen["token_s"], back["event"]) == ("frozen", None, "back")
+    assert frozen["silent_s"] >= live["silence_s"]
+    latencies = {"world": frozen["wall"] - stopped}
+    for j in (1, 3):
+        seen = [e for e in live["neighbours"][str(j)] if e["peer"] == 2]
+        assert [e["event"] for e in seen] == ["frozen", "back"]
+        latencies[f"agent {j}"] = seen[0]["wall"] - stopped
+    print(f"SIGSTOP agent 2 -> frozen after", {k: f"{1e3 * v:.0f} ms" for k, v in latencies.items()},
+          f"(silence_s = {live['silence_s']} s); back {1e3 * (back['wall'] - resumed):.0f} ms after SIGCONT")
+    series = np.load(run.out / "series.npz")
+    t = series["t"]
+    still = (t > frozen["t_s"] + 0.02) & (t < back["t_s"] - 0.02)
+    held = series["poses"][still, 1]
+    assert held.shape[0] > 0
+    np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), atol=1e-12)  # agent 2 held still
+    assert m["realtime"]["agents"]["2"]["report"]["steps"] > 0  # the resumed process finished the run
+
+
+def test_when_the_world_is_killed_the_agents_halt_at_once_and_leave_by_themselves(settled, tmp_path):
+    run = _Run(settled, tmp_path)
+    try:
+        run.wait_until(2.0)
+        world = run.pid("world")
+        os.kill(world, signal.SIGKILL)
+        killed = time.time()
+        result = run.finish()
+    finally:
+        run.finish()
+    assert not result.ok
+    m = json.loads((run.out / "metrics.json").read_text())
+    assert m["status"] == "failed" and m["failure"].startswith(f"world (pid {world}) exited with code -9")
+    exits = sorted(m["agent_exits"], key=lambda e: e["role"])
+    # Every agent left by itself (exit 1, its own last line) before the launcher would end it.
+    assert [(e["role"], e["exit_code"], e["after_world_loss"]) for e in exits] == [
+        (f"agent {i}", 1, True) for i in range(1, 6)
+    ]
+    latencies = {}
+    for e in exits:
+        assert e["last_line"].endswith("the world is gone (liveliness token dropped, silent for 3 s): robot halted, leaving")
+        log = run.log(e["role"])
+        assert "the world crashed (" in log
+        latencies[e["role"]] = e["noticed_wall"] - killed
+    print("kill -9 world -> agents gone after", {k: f"{v:.2f} s" for k, v in latencies.items()})
+    assert project_processes() == []
