@@ -7,6 +7,7 @@ on this host's wall clock).
 
 import json
 import os
+import re
 import signal
 import threading
 import time
@@ -307,11 +308,12 @@ def test_when_the_world_is_killed_the_agents_halt_at_once_and_leave_by_themselve
     assert [(e["role"], e["exit_code"], e["after_world_loss"]) for e in exits] == [
         (f"agent {i}", 1, True) for i in range(1, 6)
     ]
-    latencies = {}
+    gone, silent = {}, {}
     for e in exits:
         assert e["last_line"].endswith("the world is gone (liveliness token dropped, silent for 3 s): robot halted, leaving")
-        log = run.log(e["role"])
-        assert "the world crashed (" in log
-        latencies[e["role"]] = e["noticed_wall"] - killed
-    print("kill -9 world -> agents gone after", {k: f"{v:.2f} s" for k, v in latencies.items()})
+        # The world sends every 10 ms: a kill comes at most that long after its last message.
+        (ms,) = re.findall(r"the world crashed \(silent (\d+) ms, token dropped", run.log(e["role"]))
+        silent[e["role"]] = f"{ms} ms"
+        gone[e["role"]] = f"{e['noticed_wall'] - killed:.2f} s"
+    print("kill -9 world -> agents saw it after a silence of", silent, "and were gone after", gone)
     assert project_processes() == []
