@@ -35,7 +35,7 @@ import numpy as np
 
 from agent.body import Body
 from agent.config import AgentConfig
-from agent.liveness import LivenessEvent, PeerWatch
+from agent.liveness import PeerWatch
 from agent.process import AgentError
 from agent.step import agent_step, initial_state, outgoing_estimate, rejoined_state
 from agent.transport import Transport
@@ -121,18 +121,15 @@ class _Mailbox:
             f"{WORLD_GONE_EXIT_S:g} s): robot halted, leaving"
         )
 
-    def liveness(self, now: float) -> list[LivenessEvent]:
-        """Check both watches (caller holds the lock); log and return the new events."""
+    def liveness(self, now: float) -> None:
+        """Check both watches and log their new events (caller holds the lock)."""
         self.world.check(now)
         self.neighbours.check(now)
-        new = []
         for n, (watch, name) in enumerate(((self.world, "the world"), (self.neighbours, "neighbour"))):
             for e in watch.events[self._told[n]:]:
                 who = name if e.peer == WORLD_ID else f"{name} {e.peer}"
                 print(f"agent {self.cfg.agent_id}: {e.line(who)}", file=sys.stderr, flush=True)
-                new.append(e)
             self._told[n] = len(watch.events)
-        return new
 
     def next_check(self, now: float) -> float:
         return min(self.world.next_check(now), self.neighbours.next_check(now))
@@ -179,8 +176,10 @@ class _Mailbox:
     def on_world_token(self, key: str, alive: bool) -> None:
         with self.changed:
             if alive:
+                # A token appearing is a sign of life too (it may come before any message).
                 self.world_alive = True
                 self.world.token(WORLD_ID, True, time.monotonic())
+                self.world.heard(WORLD_ID, time.monotonic())
             elif self.world_alive:
                 self.world.token(WORLD_ID, False, time.monotonic())
             self.changed.notify_all()

@@ -22,7 +22,9 @@ from agent.step import agent_step, initial_state, rejoined_state
 from agent.wire import Sensing
 from tests.conftest import project_processes, shortened
 from tests.deploy_procs import end_all, log_tail, spawn
+from tools.cli import _liveness_summary, console
 from tools.launcher import launch_run
+from world.record import settle_time
 from world.scenario import ScenarioError, load_scenario, scenario_to_toml
 
 PERIOD = 0.1
@@ -184,7 +186,7 @@ def _detections(events, peer, kind):
 def settled(paper):
     """The paper's flocking scenario started in formation (headings along v0), realtime."""
     poses = np.column_stack([paper.desired, np.full(paper.n, np.pi / 2)])
-    return shortened(paper, 18.0).with_poses(poses).with_clock("realtime")
+    return shortened(paper, 24.0).with_poses(poses).with_clock("realtime")
 
 
 def _first(events, peer):
@@ -212,7 +214,7 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     finally:
         if replacement is not None:
             end_all([replacement])
-        run.finish()
+        run.thread.join(120)
     assert result.ok, result.failure + log_tail(run.out / "logs")
     m = result.metrics
     assert m["status"] == "ok"
@@ -222,6 +224,12 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     crash = _first(live["world"], 3)
     # The fast rule (token + 1.2 periods of silence) saw it, not the 0.25 s freeze rule.
     assert crash["event"] == "crashed" and crash["token_s"] is not None and crash["silent_s"] < live["silence_s"]
+    with console.capture() as printed:
+        _liveness_summary(m)  # what zflock run prints after the summary
+    said = printed.get()
+    assert f"agent 3 crashed (silent {1e3 * crash['silent_s']:.0f} ms, token gone)" in said
+    assert f"agent 3 rejoined (pid {replacement.pid})" in said
+    assert f"agent 3 (pid {victim}) exited with code -9; the run went on without it" in said
     latencies = {"world": crash["wall"] - killed}
     for j in (1, 2, 4):
         seen = _first(live["neighbours"][str(j)], 3)
@@ -243,8 +251,10 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), atol=1e-12)  # agent 3 held still
     errors = np.abs(series["distance_errors"]).max(axis=1)
     before, after = errors[(t > gone - 1.0) & (t < gone)].max(), errors[t > t[-1] - 1.0].max()
+    settled_at = settle_time(t, series["distance_errors"], settled.tolerance)
     print(f"max distance error: {1e3 * before:.2f} mm before the kill, {1e3 * errors[still].max():.2f} mm while "
-          f"agent 3 was gone, {1e3 * after:.2f} mm in the last second (rejoined at t = {rejoined:.2f} s)")
+          f"agent 3 was gone, {1e3 * after:.2f} mm in the last second; rejoined at t = {rejoined:.2f} s, "
+          f"under {1e3 * settled.tolerance:g} mm from t = {settled_at} s on")
     assert after < settled.tolerance, f"formation not re-acquired: {1e3 * after:.2f} mm"
 
 
@@ -266,7 +276,7 @@ def test_a_frozen_agent_is_held_and_dropped_within_the_silence_bound_and_taken_b
         run.wait_for_log("world", "agent 2 back")
         result = run.finish()
     finally:
-        run.finish()
+        run.thread.join(120)
     assert result.ok, result.failure + log_tail(run.out / "logs")
     m = result.metrics
     assert m["status"] == "ok" and "agent_exits" not in m and m["liveness"]["joined"] == []
@@ -279,7 +289,7 @@ def test_a_frozen_agent_is_held_and_dropped_within_the_silence_bound_and_taken_b
         seen = [e for e in live["neighbours"][str(j)] if e["peer"] == 2]
         assert [e["event"] for e in seen] == ["frozen", "back"]
         latencies[f"agent {j}"] = seen[0]["wall"] - stopped
-    print(f"SIGSTOP agent 2 -> frozen after", {k: f"{1e3 * v:.0f} ms" for k, v in latencies.items()},
+    print("SIGSTOP agent 2 -> frozen after", {k: f"{1e3 * v:.0f} ms" for k, v in latencies.items()},
           f"(silence_s = {live['silence_s']} s); back {1e3 * (back['wall'] - resumed):.0f} ms after SIGCONT")
     series = np.load(run.out / "series.npz")
     t = series["t"]
@@ -291,7 +301,7 @@ def test_a_frozen_agent_is_held_and_dropped_within_the_silence_bound_and_taken_b
 
 
 def test_when_the_world_is_killed_the_agents_halt_at_once_and_leave_by_themselves(settled, tmp_path):
-    run = _Run(settled, tmp_path)
+    run = _Run(shortened(settled, 8.0), tmp_path)
     try:
         run.wait_until(2.0)
         world = run.pid("world")
@@ -299,7 +309,7 @@ def test_when_the_world_is_killed_the_agents_halt_at_once_and_leave_by_themselve
         killed = time.time()
         result = run.finish()
     finally:
-        run.finish()
+        run.thread.join(120)
     assert not result.ok
     m = json.loads((run.out / "metrics.json").read_text())
     assert m["status"] == "failed" and m["failure"].startswith(f"world (pid {world}) exited with code -9")

@@ -113,6 +113,18 @@ def _fault_summary(ledger: dict) -> None:
         console.print(f"live change from tick {change['from_tick']}: {change['plan'] or 'no faults'}")
 
 
+def _liveness_summary(metrics: dict) -> None:
+    """Realtime: who was lost or back during the run (world's view) and agents that exited."""
+    for e in metrics.get("liveness", {}).get("world", []):
+        token = "" if e["token_s"] is None else ", token gone"
+        what = "away" if e["event"] == "back" else "silent"
+        console.print(f"t = {e['t_s']:.2f} s: agent {e['peer']} {e['event']} ({what} {1e3 * e['silent_s']:.0f} ms{token})")
+    for e in metrics.get("liveness", {}).get("joined", []):
+        console.print(f"agent {e['agent']} rejoined (pid {e['pid']})")
+    for e in metrics.get("agent_exits", []):
+        console.print(f"{e['role']} (pid {e['pid']}) exited with code {e['exit_code']}; the run went on without it")
+
+
 def _progress() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -170,6 +182,7 @@ def run(
         typer.echo(f"logs: {folder / 'logs'}", err=True)
         raise typer.Exit(1)
     console.print(summary(result.metrics, folder))
+    _liveness_summary(result.metrics)
     if "faults" in result.metrics:
         _fault_summary(result.metrics["faults"])
     if report:
