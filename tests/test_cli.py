@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from tests.conftest import children_of, project_processes
@@ -33,6 +34,23 @@ def test_check_rejects_with_one_line_and_exit_2(tmp_path):
     assert result.exit_code == 2
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     assert lines == [f"error: {bad}: v0.known_by: agent id 9 out of range 1..5"]
+
+
+@pytest.mark.parametrize(
+    "options, line",
+    [
+        (["--listen", "tcp/127.0.0.1:0", "--to", "tcp/127.0.0.1:9", "--duplicate", "1%"],
+         "error: --duplicate: a TCP stream has no duplicates; use --bandwidth for a slow link"),
+        (["--listen", "udp/127.0.0.1:0", "--to", "udp/127.0.0.1:9", "--bandwidth", "1mbit"],
+         "error: --bandwidth: for TCP streams only; for UDP use --rate and --queue"),
+        (["--listen", "tcp/127.0.0.1:0", "--to", "tcp/127.0.0.1:9", "--bandwidth", "fast"],
+         "error: 'fast': expected a bandwidth such as 8mbit, 500kbit or 1MB (per second)"),
+    ],
+)
+def test_proxy_rejects_what_the_protocol_cannot_have_in_one_line(options, line):
+    result = runner.invoke(app, ["proxy", *options])
+    assert result.exit_code == 2
+    assert [ln for ln in result.output.splitlines() if ln.strip()] == [line]
 
 
 def test_run_rejects_bad_scenario_before_starting_anything(tmp_path):

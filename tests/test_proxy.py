@@ -15,7 +15,17 @@ import pytest
 from agent.faults import LinkFates
 from tests.conftest import shortened
 from tools.launcher import launch_run
-from tools.proxy import Endpoint, LinkProxy, ProxyThread, parse_endpoint, parse_fraction, parse_seconds, proxy_plan
+from tools.proxy import (
+    Endpoint,
+    LinkProxy,
+    ProxyError,
+    ProxyThread,
+    parse_bandwidth,
+    parse_endpoint,
+    parse_fraction,
+    parse_seconds,
+    proxy_plan,
+)
 from tools.reference import run_reference
 from world.scenario import scenario_to_toml
 
@@ -49,6 +59,23 @@ def test_option_parsing():
     for bad in ("udp:127.0.0.1:1", "quic/127.0.0.1:1"):
         with pytest.raises(ValueError):
             parse_endpoint(bad)
+    assert parse_bandwidth("8mbit") == pytest.approx(1e6) and parse_bandwidth("64kB/s") == pytest.approx(64e3)
+    assert parse_bandwidth("500kbit") == pytest.approx(62.5e3) and parse_bandwidth("1200") == 1200.0
+    for bad in ("fast", "0", "-1MB", "8 mbps"):
+        with pytest.raises(ProxyError, match="expected a bandwidth"):
+            parse_bandwidth(bad)
+
+
+def test_what_a_stream_cannot_have_is_refused_in_one_line():
+    tcp, udp = Endpoint("tcp", LOOPBACK, 0), Endpoint("udp", LOOPBACK, 0)
+    with pytest.raises(ProxyError, match="^--duplicate: a TCP stream has no duplicates"):
+        LinkProxy(tcp, tcp, proxy_plan(duplicate=0.1))
+    with pytest.raises(ProxyError, match="^--reorder: a TCP stream has no reordering"):
+        LinkProxy(tcp, tcp, proxy_plan(0.01, 0.005, reorder=True))
+    with pytest.raises(ProxyError, match="^--rate: a TCP stream has no packet rate limit"):
+        LinkProxy(tcp, tcp, proxy_plan(rate_per_s=100.0))
+    with pytest.raises(ProxyError, match="^--bandwidth: for TCP streams only"):
+        LinkProxy(udp, udp, proxy_plan(), bandwidth=1e6)
 
 
 def test_udp_loss_and_delay_measured_at_the_receiver_match_the_plan():
@@ -131,6 +158,46 @@ def test_tcp_turns_loss_into_delay_and_keeps_the_stream():
     assert stats["dropped"] == {} and stats["retransmitted"] > 0
     assert stats["retransmitted"] == sum(not f.delivered for f in predicted(plan, 1, stats["packets"]).values())
     assert stats["max_delay_s"] >= 0.05
+
+
+def test_tcp_bandwidth_serialises_the_stream_and_pushes_back_without_loss():
+    """200 kB through a 1 MB/s link with a 16 kB waiting room: every byte arrives in order,
+    no earlier than the link could carry it, and the proxy never holds much more than its
+    waiting room (it stops reading, so the sender's window closes instead)."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind((LOOPBACK, 0))
+    server.listen(1)
+    server.settimeout(10)
+    received = bytearray()
+    done = []
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            while data := conn.recv(65536):
+                received.extend(data)
+        done.append(time.monotonic())
+
+    thread = threading.Thread(target=serve)
+    thread.start()
+    payload = bytes(range(256)) * 800
+    buffer = 16384
+    try:
+        proxy = LinkProxy(Endpoint("tcp", LOOPBACK, 0), Endpoint("tcp", LOOPBACK, server.getsockname()[1]), proxy_plan(),
+                          bandwidth=1e6, buffer_bytes=buffer)
+        with ProxyThread(proxy) as pt:
+            front = pt.start()
+            with socket.create_connection((front.host, front.port)) as client:
+                start = time.monotonic()
+                client.sendall(payload)
+            thread.join(timeout=20)
+            stats = pt.snapshot()["up"]
+    finally:
+        server.close()
+    assert bytes(received) == payload
+    assert done[0] - start >= len(payload) / 1e6 - 0.02
+    assert stats["dropped"] == {} and stats["bytes"] == len(payload)
+    assert buffer < stats["max_queued_bytes"] <= buffer + 65535
 
 
 def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):

@@ -288,17 +288,21 @@ def proxy(
     queue: Annotated[int, typer.Option("--queue", min=0, help="waiting room of the rate limiter, packets")] = 100,
     drop: Annotated[str, typer.Option("--drop", help="full queue drops the newest or the oldest packet")] = "newest",
     reorder: Annotated[bool, typer.Option("--reorder/--fifo", help="UDP: let delays reorder packets")] = False,
+    bandwidth: Annotated[Optional[str], typer.Option("--bandwidth", help="TCP: link speed, e.g. 8mbit or 1MB")] = None,
+    buffer: Annotated[int, typer.Option("--buffer", min=1, help="TCP: bytes waiting before the proxy stops reading")] = 65536,
     direction: Annotated[str, typer.Option("--direction", help="impair both, up (to --to) or down")] = "both",
     rto: Annotated[str, typer.Option("--rto", help="TCP: delay a lost segment costs")] = "200ms",
     seed: Annotated[int, typer.Option("--seed", help="seed of every decision")] = 0,
     stats_every: Annotated[str, typer.Option("--stats-every", help="print statistics this often")] = "5s",
     stats_json: Annotated[Optional[Path], typer.Option("--stats-json", help="also write them to this file")] = None,
 ) -> None:
-    """Forward a UDP or TCP endpoint to another through delay, loss, duplication and a rate limit."""
+    """Forward a UDP or TCP endpoint to another through delay, loss, duplication and a rate limit
+    (UDP), or delay, retransmission and a bandwidth (TCP)."""
     import json
 
     from agent.faults import FaultPlan
-    from tools.proxy import LinkProxy, ProxyError, parse_endpoint, parse_fraction, parse_seconds, proxy_plan, run_proxy
+    from tools.proxy import (LinkProxy, ProxyError, parse_bandwidth, parse_endpoint, parse_fraction, parse_seconds,
+                             proxy_plan, run_proxy)
 
     try:
         if direction not in ("both", "up", "down") or drop not in ("newest", "oldest"):
@@ -315,7 +319,8 @@ def proxy(
                           parse_fraction(duplicate), rate, queue, drop, reorder)
         a, b = parse_endpoint(listen), parse_endpoint(to)
         up, down = (plan if direction in ("both", "up") else FaultPlan()), (plan if direction in ("both", "down") else FaultPlan())
-        link = LinkProxy(a, b, up, seed, down_plan=down, rto_s=parse_seconds(rto))
+        link = LinkProxy(a, b, up, seed, down_plan=down, rto_s=parse_seconds(rto),
+                         bandwidth=None if bandwidth is None else parse_bandwidth(bandwidth), buffer_bytes=buffer)
         every = parse_seconds(stats_every)
     except ProxyError as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -15,7 +15,10 @@ What a user sees differs by protocol, as on a real network:
 * TCP: the stream is never lost or reordered. A "lost" chunk stands for a lost segment that
   TCP retransmits: it arrives one retransmission timeout (``rto_s``, Linux's minimum 200 ms
   by default) late, and everything behind it waits for it (head-of-line blocking). Loss
-  becomes delay.
+  becomes delay. A stream has no duplicates, reordering or queue drops; what it has is a
+  bandwidth (``bandwidth``, bytes/s): chunks are serialised one after another, and when more
+  than ``buffer_bytes`` wait the proxy stops reading, so the sender's TCP window closes
+  (back-pressure, as behind a slow link) and nothing is lost.
 
 Directions: ``up`` is listener -> target (what the connecting client sends), ``down`` the
 replies. Each client (UDP source address, TCP connection) gets its own pair of links.
@@ -82,6 +85,18 @@ def parse_seconds(text: str) -> float:
     return float(m.group(1)) * {"us": 1e-6, "ms": 1e-3, "s": 1.0, None: 1.0}[m.group(2)]
 
 
+def parse_bandwidth(text: str) -> float:
+    """``8mbit``, ``500kbit``, ``1MB``, ``64kB`` (per second; ``/s`` optional) or a bare
+    number of bytes per second -> bytes per second (> 0)."""
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:e\d+)?)\s*(bit|kbit|mbit|gbit|B|kB|MB|GB)?(?:/s)?\s*", text)
+    scale = {None: 1.0, "B": 1.0, "kB": 1e3, "MB": 1e6, "GB": 1e9,
+             "bit": 1 / 8, "kbit": 1e3 / 8, "mbit": 1e6 / 8, "gbit": 1e9 / 8}
+    value = float(m.group(1)) * scale[m.group(2)] if m else 0.0
+    if not value > 0.0:
+        raise ProxyError(f"{text!r}: expected a bandwidth such as 8mbit, 500kbit or 1MB (per second)")
+    return value
+
+
 def parse_fraction(text: str) -> float:
     """``10%`` or ``0.1`` -> 0.1 (must be in [0, 1])."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(%)?\s*", text)
@@ -140,6 +155,7 @@ class DirectionStats:
     dropped: dict = field(default_factory=dict)
     duplicated: int = 0
     retransmitted: int = 0  # TCP: chunks delayed by one RTO for a lost segment
+    max_queued_bytes: int = 0  # TCP: the most bytes the proxy held at once
     delay_sum: float = 0.0  # s, over every forwarded copy: what the plan said
     max_late: float = 0.0  # s: the latest a copy left after its planned time
     # the newest copies' planned delays (s), for the quantiles and the histogram
@@ -166,6 +182,7 @@ class DirectionStats:
             "dropped": dict(self.dropped),
             "duplicated": self.duplicated,
             "retransmitted": self.retransmitted,
+            "max_queued_bytes": self.max_queued_bytes,
             "loss_rate": sum(self.dropped.values()) / self.packets if self.packets else 0.0,
             "mean_delay_s": self.delay_sum / self.delivered if self.delivered else None,
             "p50_delay_s": q(0.5),
@@ -214,13 +231,21 @@ class _Line:
 
 class LinkProxy:
     """Forward ``listen`` -> ``to`` through ``plan`` up and ``down_plan`` down (default: the
-    same plan both ways; ``FaultPlan()`` is no faults)."""
+    same plan both ways; ``FaultPlan()`` is no faults). TCP only: ``bandwidth`` (bytes/s,
+    None: unlimited) with a waiting room of ``buffer_bytes``, per direction of a connection."""
 
     def __init__(self, listen: Endpoint, to: Endpoint, plan: FaultPlan, seed: int = 0, *,
-                 down_plan: FaultPlan | None = None, rto_s: float = 0.2):
+                 down_plan: FaultPlan | None = None, rto_s: float = 0.2,
+                 bandwidth: float | None = None, buffer_bytes: int = 65536):
         if listen.protocol != to.protocol:
             raise ProxyError(f"{listen} -> {to}: both ends must be udp or both tcp")
+        if listen.protocol == "tcp":
+            for option, model in _stream_free(plan, plan if down_plan is None else down_plan):
+                raise ProxyError(f"{option}: a TCP stream has no {model}; use --bandwidth for a slow link")
+        elif bandwidth is not None:
+            raise ProxyError("--bandwidth: for TCP streams only; for UDP use --rate and --queue")
         self.listen, self.to, self.seed, self.rto_s = listen, to, seed, rto_s
+        self.bandwidth, self.buffer_bytes = bandwidth, buffer_bytes
         self.plans = {"up": plan, "down": plan if down_plan is None else down_plan}
         self.stats = {d: DirectionStats() for d in DIRECTIONS}
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -365,13 +390,18 @@ class LinkProxy:
 
     async def _tcp_pump(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, line: _Line) -> None:
         """Copy one direction of a TCP connection chunk by chunk, delaying each chunk by its
-        fate; a lost chunk is retransmitted one RTO later, and the stream stays in order."""
+        fate; a lost chunk is retransmitted one RTO later, and the stream stays in order.
+        With a bandwidth, a chunk is serialised when the link is free (then delayed), and
+        reading stops while more than ``buffer_bytes`` wait."""
         delays = LinkFates(self.seed, PROXY_CHANNEL, line.fates.src, line.fates.dst)
         stats = self.stats[line.direction]
         pending: asyncio.Queue = asyncio.Queue()
-        last_due = 0.0
+        last_due = link_free = 0.0
+        held = 0  # bytes read and not yet written
+        written = asyncio.Event()
 
         async def write() -> None:
+            nonlocal held
             while True:
                 due, data, planned = await pending.get()
                 if data is None:
@@ -382,6 +412,8 @@ class LinkProxy:
                 stats.forwarded(planned, max(0.0, self.loop.time() - self.t0 - due))
                 writer.write(data)
                 await writer.drain()
+                held -= len(data)
+                written.set()
 
         writer_task = asyncio.ensure_future(write())
         try:
@@ -396,10 +428,18 @@ class LinkProxy:
                 ((_, fate),), ((_, timing),) = line.fates.take_resolved(), delays.take_resolved()
                 if not fate.delivered:
                     stats.retransmitted += 1
-                due = max(last_due, t + timing.delays[0] + (0.0 if fate.delivered else self.rto_s))
+                sent = t
+                if self.bandwidth is not None:
+                    sent = link_free = max(t, link_free) + len(data) / self.bandwidth
+                due = max(last_due, sent + timing.delays[0] + (0.0 if fate.delivered else self.rto_s))
                 last_due = due
                 pending.put_nowait((due, data, due - t))
+                held += len(data)
+                stats.max_queued_bytes = max(stats.max_queued_bytes, held)
                 seq += 1
+                while held > self.buffer_bytes and self.bandwidth is not None:
+                    written.clear()
+                    await written.wait()
         finally:
             pending.put_nowait((0.0, None, 0.0))
             await writer_task
@@ -414,6 +454,18 @@ def _tcp_plans(plan: FaultPlan) -> tuple[FaultPlan, FaultPlan]:
     losses = tuple(replace(r, **{**bare, "loss": r.loss}) for r in plan.rules)
     delays = tuple(replace(r, **{**bare, "delay": r.delay}) for r in plan.rules)
     return replace(plan, rules=losses), replace(plan, rules=delays)
+
+
+def _stream_free(*plans: FaultPlan):
+    """(option, model) of every impairment in ``plans`` that a TCP stream cannot have."""
+    for plan in plans:
+        for rule in plan.rules:
+            if rule.duplicate is not None:
+                yield "--duplicate", "duplicates"
+            if rule.order != "fifo":
+                yield "--reorder", "reordering"
+            if rule.rate is not None:
+                yield "--rate", "packet rate limit with drops"
 
 
 def _send(send, data: bytes) -> None:
