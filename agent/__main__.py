@@ -20,6 +20,7 @@ from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
+from agent.rtfaults import AgentFaults
 from agent.transport import ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
 
 
@@ -104,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
                     summary = {"ticks": report.ticks, "repeated": report.repeated}
                 else:
                     body, lockstep_cpu = _body(args), None
-                    report = run_realtime_agent(cfg, transport, body, watchdog_s=watchdog_s or 0.1)
+                    # the plan judges this agent's receivers in wall-clock time (agent.rtfaults)
+                    with AgentFaults(cfg.agent_id, cfg.neighbours, cfg.run_id, cfg.n_estimates, fault_plan,
+                                     transport) as rt_faults:
+                        report = run_realtime_agent(cfg, rt_faults.transport, body, watchdog_s=watchdog_s or 0.1)
+                        rt_faults.send_ledger()
                     summary = {"steps": report.steps, "realtime": report.totals}
                 usage = process_usage()
     except (AgentError, FetchError) as exc:

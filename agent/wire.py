@@ -40,6 +40,7 @@ class Kind(IntEnum):
     TIMING = 13  # agent -> world on its command key, realtime: one control step's timing
     REPORT = 14  # agent -> world on its command key, after STOP: the agent's own totals
     POSES = 15  # pose feed (motion capture bridge) -> world in tracker mode
+    FAULT_LEDGER = 16  # agent -> world on its command key, realtime, after STOP: what its receivers' faults did
 
 FAULT_ACTIONS = ("set", "clear", "show")
 
@@ -314,6 +315,9 @@ class Codec:
     def report(self, sender: int, body: dict) -> bytes:
         return self._pack(Kind.REPORT, sender, -1, [body])
 
+    def fault_ledger(self, sender: int, body: dict) -> bytes:
+        return self._pack(Kind.FAULT_LEDGER, sender, -1, [body])
+
     def sense(self, s: Sensing) -> bytes:
         body = [
             s.t,
@@ -333,11 +337,27 @@ class Codec:
         return self._pack(Kind.COMMAND, c.sender, c.tick, body)
 
     # -- decoder --------------------------------------------------------------------
+    @staticmethod
+    def peek_kind(payload: bytes) -> int | None:
+        """The kind number of an envelope without decoding its body (None: not an
+        envelope). For routing only: :meth:`decode` still validates everything."""
+        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=MAX_PAYLOAD + 1)
+        try:
+            unpacker.feed(payload)
+            if unpacker.read_array_header() != 6:
+                return None
+            unpacker.skip()  # version
+            unpacker.skip()  # run id
+            kind = unpacker.unpack()
+        except Exception:  # msgpack raises several unrelated types
+            return None
+        return kind if type(kind) is int else None
+
     def decode(self, payload: bytes) -> tuple[Kind, int, int, object]:
         """Return ``(kind, sender, tick, message)``; raise WireError for anything invalid.
 
         ``message`` is a Sensing, Estimate or Command for those kinds, the pid for READY,
-        the reason for STOP, the dict for STATUS, CONFIG and REPORT, a Timing or a PoseFrame,
+        the reason for STOP, the dict for STATUS, CONFIG, REPORT and FAULT_LEDGER, a Timing or a PoseFrame,
         None for HELLO, PROBE and FAULT_ACK (whose tick is the change's),
         ``(request id, action, plan TOML, from tick)`` for FAULT_REQUEST, the plan TOML for
         FAULT_CHANGE (tick: from when), and ``(request id, dict)`` for FAULT_REPLY.
@@ -394,7 +414,7 @@ class Codec:
         if kind is Kind.STOP:
             (reason,) = body
             return str(reason)
-        if kind in (Kind.STATUS, Kind.CONFIG, Kind.REPORT):
+        if kind in (Kind.STATUS, Kind.CONFIG, Kind.REPORT, Kind.FAULT_LEDGER):
             (info,) = body
             if not isinstance(info, dict):
                 raise WireError(f"{kind.name.lower()} body")

@@ -339,7 +339,7 @@ def proxy(
         raise typer.Exit(1)
 
 
-fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (lockstep: from a stated tick).")
+fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (from a stated tick; realtime: at once by default).")
 app.add_typer(fault_app, name="fault")
 RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
 TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one)")]
@@ -369,14 +369,24 @@ def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fau
               tick: TickOpt = None, at: AtOpt = None) -> None:
     """Replace the run's fault plan from a tick on."""
     reply = _fault_request(run_dir, "set", plan, tick, at)
-    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}")
+    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
 
 
 @fault_app.command("clear")
 def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> None:
     """No faults from a tick on."""
     reply = _fault_request(run_dir, "clear", None, tick, at)
-    console.print(f"no faults from tick {reply['applied_from_tick']}")
+    console.print(f"no faults from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+
+
+def _realtime_change(reply: dict) -> str:
+    """When a realtime run's world applied a change and which agents acknowledged it."""
+    if "applied_s" not in reply:
+        return ""
+    text = f" (t = {reply['applied_s']:.3f} s; acknowledged by agents {reply['acknowledged_by']}"
+    if reply["not_acknowledged"]:
+        text += f", NOT by {reply['not_acknowledged']}"
+    return text + ")"
 
 
 @fault_app.command("show")

@@ -1,9 +1,11 @@
 """``zflock fault set|clear|show``: change the fault plan of a running run over Zenoh.
 
 The run folder tells where the run is: ``connect.json`` (run id and the world's endpoint,
-written by the launcher) and ``scenario.toml`` (for dt). A request is repeated until the
-world answers it (Zenoh routes form asynchronously); the world applies a change at the
-boundary before the requested tick (see :mod:`world.live_faults`).
+written by the launcher) and ``scenario.toml`` (for the length of the world's tick: dt, or
+1/world_hz under the realtime clock). A request is repeated until the world answers it
+(Zenoh routes form asynchronously). In lockstep the world applies a change at the boundary
+before the requested tick (see :mod:`world.live_faults`); in realtime when that tick's time
+has come, at once by default, and every agent on receipt (see :mod:`agent.rtfaults`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import zenoh
 from agent.faults import load_fault_plan, plan_to_toml
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
+from world.scenario import RealtimeRates
 
 RETRY_S = 0.05
 
@@ -29,10 +32,13 @@ class FaultControlError(RuntimeError):
 
 
 def run_endpoint(run_dir: Path) -> tuple[str, list[str], float]:
-    """(run id, connect endpoints, dt s) of a run folder."""
+    """(run id, connect endpoints, length of a world tick s) of a run folder."""
     try:
         info = json.loads((run_dir / "connect.json").read_text())
-        dt = float(tomllib.loads((run_dir / "scenario.toml").read_text())["dt"])
+        scenario = tomllib.loads((run_dir / "scenario.toml").read_text())
+        dt = float(scenario["dt"])
+        if scenario.get("clock") == "realtime":
+            dt = 1.0 / float(scenario.get("realtime", {}).get("world_hz", RealtimeRates.world_hz))
     except (OSError, ValueError, KeyError) as exc:
         raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run ({exc})") from None
     return info["run_id"], info["connect"], dt

@@ -335,6 +335,9 @@ def plot_errors(run: Run, path: Path) -> Path:
 def _faults_skip(run: Run) -> str:
     if "faults" not in run.metrics:
         return "the run has no fault data"
+    if run.metrics["faults"].get("clock") == "realtime":
+        # realtime fates depend on arrival order and times, which the folder does not keep
+        return "a realtime run's fates cannot be replayed (its counts are in metrics.json faults)"
     return "the run folder has no fault plan to replay (faults.toml or [faults] in scenario.toml)"
 
 
@@ -352,7 +355,7 @@ def write_report(run: Run, animate: bool = False) -> Report:
     report.written.append(plot_errors(run, run.folder / "errors.png"))
     from tools.faults_plot import has_fault_plan, plot_faults
 
-    if "faults" in run.metrics and has_fault_plan(run):
+    if "faults" in run.metrics and run.metrics["faults"].get("clock") != "realtime" and has_fault_plan(run):
         report.written.append(plot_faults(run, run.folder / "faults.png"))
     else:
         report.skipped.append(("faults.png", _faults_skip(run)))

@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.faults import run_links
 from agent.lifecycle import Presence
+from agent.rtfaults import WorldFaults
 from agent.transport import Transport
 from agent.wire import Codec, Command, Keys, Kind, Timing, WireError
 from world.kinematics import clamp_inputs
@@ -213,6 +215,9 @@ def run_realtime_world(
     recorder = Recorder(world, out)
     hold = CommandHold(placeholder_commands(scenario), rates.watchdog_s)
     box = _Inbox(n, codec, hold)
+    # The fault plan judges the command receivers in wall-clock time (agent.rtfaults).
+    faults = WorldFaults(scenario.faults, scenario.seed, run_id, n, scenario.n_estimates, transport)
+    transport = faults.transport
     for i in agent_ids:
         transport.subscribe(keys.command(i), box.on_command(i))
     transport.watch_tokens(keys.alive_agents(), box.on_token)
@@ -247,6 +252,7 @@ def run_realtime_world(
         ready_s = time.perf_counter() - start
 
         loop_start = time.monotonic()
+        faults.start(loop_start, dt)
         last_status = previous = loop_start
         for tick in range(ticks):
             due = loop_start + tick * dt
@@ -285,11 +291,13 @@ def run_realtime_world(
         reason = failure or "end of run"
         with box.changed:
             box.over = True
+        faults.end()
         for i in agent_ids:
             send_sense[i](codec.stop(tick, reason))
         recorder.close()
 
     if failure is not None:
+        faults.close()
         box.await_departures(departure_timeout_s)
         if recorder.count > 0:
             write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
@@ -297,6 +305,8 @@ def run_realtime_world(
 
     with box.changed:
         box.changed.wait_for(lambda: len(box.reports) == n, report_timeout_s)
+    fault_section = faults.ledger(run_links(n, scenario.edges), report_timeout_s) if faults.active else None
+    faults.close()
     box.await_departures(departure_timeout_s)
     with box.changed:
         timings = {i: list(box.timings[i]) for i in agent_ids}
@@ -320,6 +330,7 @@ def run_realtime_world(
         "observer_chatter_floor_mps": scenario.gains.alpha[0] / rates.control_hz,
         "rejected_messages": rejected,
         "realtime": section,
+        **({"faults": fault_section} if fault_section is not None else {}),
         "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": box.ready[i]} for i in agent_ids],
     }
