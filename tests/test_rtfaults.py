@@ -1,0 +1,158 @@
+"""Fault plans in realtime runs: receivers judged in wall-clock time, live changes."""
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent.faults import LinkFates, parse_fault_text
+from agent.rtfaults import AgentFaults
+from agent.transport import MemoryBus, MemoryTransport
+from agent.wire import Codec, Estimate, Keys, Sensing
+from tests.conftest import project_processes, shortened
+from tests.deploy_procs import log_tail
+from tools.faultctl import request
+from tools.launcher import launch_run
+from world.scenario import scenario_to_toml
+
+ZFLOCK = shutil.which("zflock", path=str(Path(sys.executable).parent)) or "zflock"
+LOSSY = '[faults]\nseed = 11\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 0.4 }\n'
+CUT = '[faults]\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 1.0 }\n'
+
+
+def _planned_drops(plan_text: str, channel: str, src: int, dst: int, count: int, seed: int) -> list[int]:
+    """Sequence numbers the plan drops among the first ``count`` messages of a link whose
+    plan does not depend on time (so any arrival time gives the same fates)."""
+    plan = parse_fault_text(plan_text, "test")
+    fates = LinkFates(seed, channel, src, dst)
+    for seq in range(count):
+        fates.arrive(seq, 0.0, plan)
+    return [seq for seq, fate in fates.take_resolved() if not fate.delivered]
+
+
+def test_receivers_drop_exactly_the_planned_messages_and_deliver_delayed_ones_late():
+    plan_text = LOSSY + '[[faults.link]]\nlinks = [[3, 2]]\ndelay = { model = "constant", value = 0.03 }\n'
+    bus, run_id = MemoryBus(), "rtf"
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    got: dict[int, list[tuple[int, float]]] = {1: [], 3: []}
+    arrived = threading.Condition()
+
+    def receiver(j):
+        def on_payload(key, payload):
+            _, _, tick, _ = codec.decode(payload)
+            with arrived:
+                got[j].append((tick, time.monotonic()))
+                arrived.notify_all()
+        return on_payload
+
+    with AgentFaults(2, (1, 3), run_id, 1, parse_fault_text(plan_text, "plan"), MemoryTransport(bus)) as layer:
+        for j in (1, 3):
+            layer.transport.subscribe(keys.estimate(j), receiver(j))
+        layer.transport.subscribe(keys.sense(2), lambda key, payload: None)
+        send = MemoryTransport(bus)
+        sensing = Sensing(tick=0, t=0.0, rel_positions=np.zeros((2, 2)), rel_headings=np.zeros(2))
+        send.publisher(keys.sense(2))(codec.sense(sensing))  # starts the run clock
+        sent_at = {}
+        for tick in range(300):
+            send.publisher(keys.estimate(1))(codec.estimate(Estimate(1, tick, np.zeros((1, 2)), np.zeros(2))))
+        for tick in range(40):
+            sent_at[tick] = time.monotonic()
+            send.publisher(keys.estimate(3))(codec.estimate(Estimate(3, tick, np.zeros((1, 2)), np.zeros(2))))
+        with arrived:
+            assert arrived.wait_for(lambda: len(got[3]) == 40, 5.0), f"delayed estimates missing: {len(got[3])}"
+        rows = {(r["channel"], r["from"]): r for r in layer.rows()}
+
+    dropped = _planned_drops(LOSSY, "est", 1, 2, 300, 11)
+    assert [tick for tick, _ in got[1]] == [t for t in range(300) if t not in dropped]
+    assert rows[("est", 1)]["dropped"] == {"loss": len(dropped)} and rows[("est", 1)]["sent"] == 300
+    assert [tick for tick, _ in got[3]] == list(range(40))  # fifo, none lost
+    assert all(at - sent_at[tick] >= 0.03 for tick, at in got[3])
+    np.testing.assert_allclose(rows[("est", 3)]["mean_delay_s"], 0.03)
+    assert rows[("est", 3)]["in_flight_at_end"] == 0 and rows[("sense", 0)]["delivered"] == 1
+
+
+def test_realtime_run_loses_the_planned_share_of_one_estimate_link(paper, tmp_path):
+    source, plan = tmp_path / "s.toml", tmp_path / "lossy.toml"
+    source.write_text(scenario_to_toml(shortened(paper, 3.0)))
+    plan.write_text(LOSSY)
+    out = tmp_path / "run"
+    proc = subprocess.run([ZFLOCK, "run", str(source), "--clock", "realtime", "--faults", str(plan), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
+    m = json.loads((out / "metrics.json").read_text())
+    ledger = m["faults"]
+    assert m["clock"] == "realtime" and ledger["clock"] == "realtime" and ledger["missing_ledgers"] == []
+    assert len(ledger["links"]) == 2 * len(paper.edges) + 2 * paper.n  # every link of the run, counted
+    lossy = next(r for r in ledger["links"] if (r["channel"], r["from"], r["to"]) == ("est", 1, 2))
+    sent = lossy["sent"]
+    assert sent >= 60  # about 30 Hz for 3 s
+    # every decision is the pure function of (seed, link, channel, message number) ...
+    assert lossy["dropped"] == {"loss": len(_planned_drops(LOSSY, "est", 1, 2, sent, 11))}
+    # ... and the realised loss is the planned one within 4.5 standard errors
+    assert abs(lossy["loss_rate"] - 0.4) < 4.5 * np.sqrt(0.4 * 0.6 / sent)
+    assert all(not r["dropped"] and r["delivered"] == r["sent"] for r in ledger["links"] if r is not lossy)
+    assert ledger["totals"]["est"]["dropped"] == lossy["dropped"]["loss"]
+
+
+def test_live_fault_set_changes_what_a_running_realtime_run_receives(paper, tmp_path):
+    scenario = shortened(paper, 6.0, clock="realtime")
+    source, cut = tmp_path / "s.toml", tmp_path / "cut.toml"
+    source.write_text(scenario_to_toml(scenario))
+    cut.write_text(CUT)
+    out = tmp_path / "run"
+    replies, errors, threads = {}, [], []
+
+    def control() -> None:
+        try:
+            proc = subprocess.run([ZFLOCK, "fault", "set", str(out), str(cut)], capture_output=True, text=True,
+                                  timeout=60)
+            replies["set"] = proc
+            replies["shown"] = shown = request(out, "show")
+            replies["clear"] = request(out, "clear", tick=shown["plans"][-1]["from_tick"] + 150)
+        except Exception as exc:  # reported by the main thread
+            errors.append(exc)
+
+    def on_status(status):
+        if not threads:
+            threads.append(threading.Thread(target=control))
+            threads[0].start()
+
+    result = launch_run(scenario, str(source), out, on_status=on_status)
+    for t in threads:
+        t.join()
+    assert result.ok, result.failure
+    assert not errors, errors
+    assert replies["set"].returncode == 0, replies["set"].stderr
+    said = " ".join(replies["set"].stdout.split())  # the console wraps long lines
+    assert "acknowledged by agents [1, 2, 3, 4, 5]" in said
+    m = json.loads((out / "metrics.json").read_text())
+    changes = m["faults"]["changes"]
+    assert [c["from_tick"] for c in changes] == [replies["shown"]["plans"][-1]["from_tick"],
+                                                 replies["clear"]["applied_from_tick"]]
+    assert f"in force from tick {changes[0]['from_tick']} " in said
+    for change in changes:
+        assert change["acknowledged_by"] == [1, 2, 3, 4, 5]
+        assert sorted(change["applied_s_by_agent"]) == ["1", "2", "3", "4", "5"]
+    t_set, t_clear = changes[0]["applied_s_by_agent"]["2"], changes[1]["applied_s_by_agent"]["2"]
+    assert 0 < t_set < t_clear < scenario.duration
+    link = next(r for r in m["faults"]["links"] if (r["channel"], r["from"], r["to"]) == ("est", 1, 2))
+    # agent 1 publishes at 30 Hz: what reached agent 2 while the cut was in force was dropped
+    assert link["dropped"]["loss"] > 0.5 * 30 * (t_clear - t_set)
+    assert link["delivered"] > 0 and link["delivered"] + link["dropped"]["loss"] == link["sent"]
+    assert all(not r["dropped"] for r in m["faults"]["links"] if r is not link)
+    # what agent 2 used from agent 1 aged while the cut was in force, and only then
+    timing = np.load(out / "realtime.npz")
+    column = list(paper.neighbours(1) + 1).index(1)
+    ticks, ages = timing["agent2_sensing_tick"], timing["agent2_neighbour_age_s"][:, column]
+    t = ticks * m["faults"]["dt"]
+    used = ticks >= 0
+    during = used & (t > t_set) & (t < t_clear)
+    outside = used & ((t < t_set) | (t > t_clear + 0.2))
+    assert ages[during].max() > 0.5 * (t_clear - t_set)
+    assert ages[outside].max() < ages[during].max() / 2
+    assert project_processes() == []
