@@ -15,7 +15,7 @@ import zenoh
 
 from agent.body import ROBOTS, DiffDriveBody, DiffDriveDriver, DiffDriveGeometry, SerialLine, SimBody
 from agent.config import AgentConfig
-from agent.faults import FaultPlanError, Faults, load_fault_plan
+from agent.faults import FaultPlanError, Faults, load_fault_plan, parse_fault_text
 from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
                 plan = fetch_plan(session, args.id, args.run_id, args.wait)
                 cfg, clock = plan["agent"], plan["clock"]
                 watchdog_s = watchdog_s or plan["watchdog_s"]
+                if fault_plan is None and plan.get("faults"):
+                    fault_plan = parse_fault_text(plan["faults"], f"the fault plan served to agent {args.id}")
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)
             with ZenohTransport(session, reliable=not args.best_effort) as transport:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from agent.faults import parse_fault_text
 from agent.remote import FetchError, fetch_plan
 from agent.transport import zenoh_config
 from agent.wire import Command
@@ -39,6 +40,13 @@ def test_realtime_plans_carry_the_control_period_and_the_clock(paper):
     assert plan["clock"] == "realtime" and plan["watchdog_s"] == 0.1
     assert plan["agent"]["dt"] == 1 / 30 and tuple(plan["agent"]["neighbours"]) == (1, 3)
     assert agent_plan(paper, 2, "r1")["agent"]["dt"] == paper.dt
+
+
+def test_plans_carry_the_fault_plan_with_the_run_seed(paper):
+    assert agent_plan(paper, 2, "r1")["faults"] == ""
+    plan = parse_fault_text('[faults]\n[[faults.link]]\nloss = { model = "bernoulli", p = 0.2 }\n', "plan")
+    served = parse_fault_text(agent_plan(paper.with_faults(plan), 2, "r1")["faults"], "served")
+    assert served.seed == paper.seed and served.rules == plan.rules
 
 
 def test_an_agent_fetches_its_plan_and_refuses_to_guess_between_runs(paper):

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import zenoh
 
+from agent.faults import plan_to_toml
 from agent.transport import ZenohTransport
 from agent.wire import Codec, Keys
 from world.process import run_world
@@ -21,7 +22,8 @@ from world.tracker import PoseTracker
 
 
 def agent_plan(scenario: Scenario, agent_id: int, run_id: str) -> dict:
-    """What agent ``agent_id`` is told: ``{"agent": config dict, "clock": str, "watchdog_s": s}``.
+    """What agent ``agent_id`` is told: ``{"agent": config dict, "clock": str, "watchdog_s": s,
+    "faults": the run's fault plan TOML with its seed ("" without one)}``.
 
     Under the realtime clock the config's dt is the agent's control period 1/control_hz.
     """
@@ -29,7 +31,9 @@ def agent_plan(scenario: Scenario, agent_id: int, run_id: str) -> dict:
         cfg = realtime_agent_config(scenario, agent_id, run_id)
     else:
         cfg = scenario.agent_config(agent_id, run_id)
-    return {"agent": cfg.to_dict(), "clock": scenario.clock, "watchdog_s": scenario.realtime.watchdog_s}
+    faults = "" if scenario.faults is None else plan_to_toml(scenario.faults.with_seed(scenario.seed))
+    return {"agent": cfg.to_dict(), "clock": scenario.clock, "watchdog_s": scenario.realtime.watchdog_s,
+            "faults": faults}
 
 
 def serve_configs(session: zenoh.Session, scenario: Scenario, run_id: str) -> list:
