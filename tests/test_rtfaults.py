@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.faults import LinkFates, parse_fault_text
-from agent.rtfaults import AgentFaults
+from agent.rtfaults import AgentFaults, WorldFaults
 from agent.transport import MemoryBus, MemoryTransport
 from agent.wire import Codec, Estimate, Keys, Sensing
 from tests.conftest import project_processes, shortened
@@ -74,6 +74,55 @@ def test_receivers_drop_exactly_the_planned_messages_and_deliver_delayed_ones_la
     assert all(at - sent_at[tick] >= 0.03 for tick, at in got[3])
     np.testing.assert_allclose(rows[("est", 3)]["mean_delay_s"], 0.03)
     assert rows[("est", 3)]["in_flight_at_end"] == 0 and rows[("sense", 0)]["delivered"] == 1
+
+
+def test_a_delayed_delivery_waits_without_spinning():
+    bus, keys, codec = MemoryBus(), Keys("idle"), Codec("idle", 1)
+    plan = parse_fault_text('[faults]\nseed = 1\n[[faults.link]]\ndelay = { model = "constant", value = 0.4 }\n', "p")
+    done = threading.Event()
+    with AgentFaults(2, (1,), "idle", 1, plan, MemoryTransport(bus)) as layer:
+        layer.transport.subscribe(keys.estimate(1), lambda key, payload: done.set())
+        cpu = time.process_time()
+        MemoryTransport(bus).publisher(keys.estimate(1))(codec.estimate(Estimate(1, 0, np.zeros((1, 2)), np.zeros(2))))
+        assert not done.is_set()
+        assert done.wait(5.0)
+        assert time.process_time() - cpu < 0.2  # 0.4 s of waiting cost (almost) no CPU
+
+
+def test_a_live_change_reaches_an_agent_with_the_run_seed_and_is_acknowledged():
+    bus, run_id = MemoryBus(), "live"
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    replies = []
+    replied = threading.Condition()
+
+    def on_reply(key, payload):
+        with replied:
+            replies.append(codec.decode(payload)[3])
+            replied.notify_all()
+
+    client = MemoryTransport(bus)
+    client.subscribe(keys.fault_replies(), on_reply)
+    with WorldFaults(None, 23, run_id, 2, 1, MemoryTransport(bus)) as world, \
+            AgentFaults(1, (2,), run_id, 1, None, MemoryTransport(bus)) as agent, \
+            AgentFaults(2, (1,), run_id, 1, None, MemoryTransport(bus)):
+        for i in (1, 2):
+            world.transport.subscribe(keys.command(i), lambda key, payload: None)
+        received = []
+        agent.transport.subscribe(keys.estimate(2), lambda key, payload: received.append(codec.decode(payload)[2]))
+        cut = LOSSY.replace("seed = 11\n", "").replace("[[1, 2]]", "[[2, 1]]")
+        client.publisher(keys.fault_requests())(codec.fault_request("r1", "set", cut, -1))
+        client.publisher(keys.fault_requests())(codec.fault_request("r1", "set", cut, -1))  # a repeat
+        world.start(time.monotonic(), 0.01)  # a change asked for before the start waits for it
+        with replied:
+            assert replied.wait_for(lambda: replies, 5.0)
+        assert "acknowledged_by" in replies[0][1], replies
+        assert replies[0][1]["acknowledged_by"] == [1, 2] and replies[0][1]["not_acknowledged"] == []
+        assert agent.seed == 23 and len(world.epochs) == 2  # the run's seed; the repeat changed nothing
+        for tick in range(200):
+            MemoryTransport(bus).publisher(keys.estimate(2))(
+                codec.estimate(Estimate(2, tick, np.zeros((1, 2)), np.zeros(2))))
+    dropped = _planned_drops(cut, "est", 2, 1, 200, 23)
+    assert received == [t for t in range(200) if t not in dropped] and dropped
 
 
 def test_realtime_run_loses_the_planned_share_of_one_estimate_link(paper, tmp_path):
