@@ -505,8 +505,8 @@ class WorldFaults(RealtimeFaults):
                 tick += 1  # one change per tick: the ledger keys changes by tick
             self.plan = plan or NO_FAULTS
             self.epochs.append({"from_tick": tick, "from_s": t, "plan": self.plan})
-            change = {"from_tick": tick, "from_s": t, "acked": set(),
-                      "payload": self.codec.fault_change(tick, "" if plan is None else plan_to_toml(_with_run_seed(plan, self.seed))),
+            toml = "" if plan is None else plan_to_toml(_with_run_seed(plan, self.seed))
+            change = {"from_tick": tick, "from_s": t, "acked": set(), "payload": self.codec.fault_change(tick, toml),
                       "deadline": time.monotonic() + CHANGE_ACK_TIMEOUT_S}
             self.in_progress[request_id] = change
         self._distribute(request_id)

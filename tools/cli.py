@@ -345,8 +345,8 @@ def proxy(
 fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (from a stated tick; realtime: at once by default).")
 app.add_typer(fault_app, name="fault")
 RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
-TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one)")]
-AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time, s")]
+TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one; realtime: now)")]
+AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time (realtime: run time), s")]
 
 
 def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None) -> dict:
