@@ -373,6 +373,7 @@ def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fau
     """Replace the run's fault plan from a tick on."""
     reply = _fault_request(run_dir, "set", plan, tick, at)
     console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
 
 
 @fault_app.command("clear")
@@ -380,16 +381,22 @@ def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> N
     """No faults from a tick on."""
     reply = _fault_request(run_dir, "clear", None, tick, at)
     console.print(f"no faults from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
 
 
 def _realtime_change(reply: dict) -> str:
     """When a realtime run's world applied a change and which agents acknowledged it."""
     if "applied_s" not in reply:
         return ""
-    text = f" (t = {reply['applied_s']:.3f} s; acknowledged by agents {reply['acknowledged_by']}"
-    if reply["not_acknowledged"]:
-        text += f", NOT by {reply['not_acknowledged']}"
-    return text + ")"
+    return f" (t = {reply['applied_s']:.3f} s; acknowledged by agents {reply['acknowledged_by']})"
+
+
+def _unacknowledged_exit(reply: dict) -> None:
+    """Exit 1 when agents of a realtime run did not acknowledge the change (they may not
+    have it: the world applied it all the same)."""
+    if reply.get("not_acknowledged"):
+        typer.echo(f"error: agents {reply['not_acknowledged']} did not acknowledge the change", err=True)
+        raise typer.Exit(1)
 
 
 @fault_app.command("show")
