@@ -205,3 +205,24 @@ def test_live_fault_set_changes_what_a_running_realtime_run_receives(paper, tmp_
     assert ages[during].max() > 0.5 * (t_clear - t_set)
     assert ages[outside].max() < ages[during].max() / 2
     assert project_processes() == []
+
+
+def test_a_change_an_agent_never_acknowledges_is_answered_with_it_named(monkeypatch):
+    monkeypatch.setattr("agent.rtfaults.CHANGE_ACK_TIMEOUT_S", 0.3)
+    bus, run_id = MemoryBus(), "noack"
+    keys, codec = Keys(run_id), Codec(run_id, 1)
+    replies = []
+    replied = threading.Event()
+    client = MemoryTransport(bus)
+    client.subscribe(keys.fault_replies(), lambda key, payload: (replies.append(codec.decode(payload)[3]),
+                                                                  replied.set()))
+    with WorldFaults(None, 1, run_id, 2, 1, MemoryTransport(bus)) as world, \
+            AgentFaults(1, (2,), run_id, 1, None, MemoryTransport(bus)):  # agent 2 never answers
+        for i in (1, 2):
+            world.transport.subscribe(keys.command(i), lambda key, payload: None)
+        world.start(time.monotonic(), 0.01)
+        client.publisher(keys.fault_requests())(codec.fault_request("r", "clear", "", -1))
+        assert replied.wait(5.0)
+    info = replies[0][1]
+    assert info["acknowledged_by"] == [1] and info["not_acknowledged"] == [2]
+    assert world.epochs[-1]["acknowledged_by"] == [1]
