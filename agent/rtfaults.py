@@ -73,8 +73,8 @@ class RunClock:
         return 0.0 if self.origin is None else max(0.0, time.monotonic() - self.origin)
 
     def monotonic(self, t: float) -> float:
-        """The monotonic instant of run time ``t``."""
-        return (self.origin or 0.0) + t
+        """The monotonic instant of run time ``t`` (once the clock has started)."""
+        return self.origin + t
 
 
 class Scheduler:
@@ -206,7 +206,9 @@ class RealtimeLink:
             record.delays.append(fate.delays[0])
             record.delay_sum += fate.delays[0]
             for delay in fate.delays:
-                if t_in + delay <= t_now:
+                # before the run clock is known (an estimate overtaking this agent's first
+                # measurement by a few ms) there is no instant to wait for: hand it over now
+                if t_in + delay <= t_now or clock.origin is None:
                     due_now.append((key, payload))
                 else:
                     record.in_flight += 1
@@ -214,7 +216,9 @@ class RealtimeLink:
         service = self.fates.next_service()
         if service is not None and self._service_at != service:
             self._service_at = service
-            self.layer.scheduler.at(clock.monotonic(service), self._serve)
+            known = clock.origin is not None
+            when = clock.monotonic(service) if known else time.monotonic() + max(0.0, service - t_now)
+            self.layer.scheduler.at(when, self._serve)
         return due_now
 
     def _hand_over(self, key: str, payload: bytes) -> None:
