@@ -155,6 +155,9 @@ def run(
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
+    if (s.clock == "realtime" or tracker) and s.faults is not None and s.faults.staleness == "max_age":
+        typer.echo('warning: faults.staleness: "max_age" is not applied under the realtime clock '
+                   "(its agents use the newest estimate of each neighbour, however old)", err=True)
     folder = _out(out, s)
     if hosts is not None:
         if tracker:
@@ -344,11 +347,11 @@ def proxy(
         raise typer.Exit(1)
 
 
-fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (lockstep: from a stated tick).")
+fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (from a stated tick; realtime: at once by default).")
 app.add_typer(fault_app, name="fault")
 RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
-TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one)")]
-AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time, s")]
+TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one; realtime: now)")]
+AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time (realtime: run time), s")]
 
 
 def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None) -> dict:
@@ -374,14 +377,31 @@ def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fau
               tick: TickOpt = None, at: AtOpt = None) -> None:
     """Replace the run's fault plan from a tick on."""
     reply = _fault_request(run_dir, "set", plan, tick, at)
-    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}")
+    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
 
 
 @fault_app.command("clear")
 def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> None:
     """No faults from a tick on."""
     reply = _fault_request(run_dir, "clear", None, tick, at)
-    console.print(f"no faults from tick {reply['applied_from_tick']}")
+    console.print(f"no faults from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
+
+
+def _realtime_change(reply: dict) -> str:
+    """When a realtime run's world applied a change and which agents acknowledged it."""
+    if "applied_s" not in reply:
+        return ""
+    return f" (t = {reply['applied_s']:.3f} s; acknowledged by agents {reply['acknowledged_by']})"
+
+
+def _unacknowledged_exit(reply: dict) -> None:
+    """Exit 1 when agents of a realtime run did not acknowledge the change (they may not
+    have it: the world applied it all the same)."""
+    if reply.get("not_acknowledged"):
+        typer.echo(f"error: agents {reply['not_acknowledged']} did not acknowledge the change", err=True)
+        raise typer.Exit(1)
 
 
 @fault_app.command("show")
