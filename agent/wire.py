@@ -93,6 +93,9 @@ class Keys:
     def alive_agents(self) -> str:
         return f"{self.prefix}/alive/agent/*"
 
+    def alive_everyone(self) -> str:
+        return f"{self.prefix}/alive/**"
+
     def everything(self) -> str:
         return f"{self.prefix}/**"
 

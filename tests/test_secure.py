@@ -43,6 +43,8 @@ def test_acl_lets_an_agent_publish_only_its_own_keys():
     assert rules["agent-2-publish"]["flows"] == ["ingress"]
     assert rules["agent-2-publish"]["key_exprs"] == ["zflock/*/est/2", "zflock/*/cmd/2", "zflock/*/alive/agent/2"]
     assert "put" not in rules["agent-2-read"]["messages"]
+    assert rules["agent-2-read"]["key_exprs"] == [
+        "zflock/*/sense/2", "zflock/*/est/*", "zflock/*/alive/**", "zflock/*/config/2", "zflock/*/fault/change"]
     assert {p["id"]: p["subjects"] for p in acl["policies"]}["agent-2"] == ["agent-2"]
 
 

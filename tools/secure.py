@@ -23,6 +23,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from agent.wire import Keys
+
 ACL_MESSAGES = (
     "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
@@ -40,11 +42,12 @@ def agent_name(i: int) -> str:
 
 def acl_config(n: int) -> dict:
     """The router's ``access_control`` section for agents 1..n (see the module docstring)."""
+    any_run = Keys("*")
     rules = [
         {"id": "world", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": list(ACL_MESSAGES), "key_exprs": ["zflock/**"]},
+         "messages": list(ACL_MESSAGES), "key_exprs": [Keys("**").prefix]},
         {"id": "agents-receive", "permission": "allow", "flows": ["egress"],
-         "messages": list(ACL_MESSAGES), "key_exprs": ["zflock/**"]},
+         "messages": list(ACL_MESSAGES), "key_exprs": [Keys("**").prefix]},
     ]
     subjects = [
         {"id": "world", "cert_common_names": ["world"]},
@@ -58,10 +61,11 @@ def acl_config(n: int) -> dict:
         me = agent_name(i)
         rules.append({"id": f"{me}-publish", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
-                      "key_exprs": [f"zflock/*/est/{i}", f"zflock/*/cmd/{i}", f"zflock/*/alive/agent/{i}"]})
+                      "key_exprs": [any_run.estimate(i), any_run.command(i), any_run.alive_agent(i)]})
         rules.append({"id": f"{me}-read", "permission": "allow", "flows": ["ingress"],
                       "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
-                      "key_exprs": [f"zflock/*/sense/{i}", "zflock/*/est/*", "zflock/*/alive/**", f"zflock/*/config/{i}"]})
+                      "key_exprs": [any_run.sense(i), any_run.estimate("*"), any_run.alive_everyone(),
+                                    any_run.config(i), any_run.fault_changes()]})
         subjects.append({"id": me, "cert_common_names": [me]})
         policies.append({"id": me, "rules": [f"{me}-publish", f"{me}-read"], "subjects": [me]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
