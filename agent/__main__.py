@@ -15,11 +15,12 @@ import zenoh
 
 from agent.body import ROBOTS, DiffDriveBody, DiffDriveDriver, DiffDriveGeometry, SerialLine, SimBody
 from agent.config import AgentConfig
-from agent.faults import FaultPlanError, Faults, load_fault_plan
+from agent.faults import FaultPlanError, Faults, load_fault_plan, parse_fault_text
 from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
+from agent.rtfaults import AgentFaults
 from agent.transport import ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
 
 
@@ -95,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                 cfg, clock = plan["agent"], plan["clock"]
                 watchdog_s = watchdog_s or plan["watchdog_s"]
                 silence_s = silence_s or plan.get("silence_s")
+                if fault_plan is None and plan.get("faults"):
+                    fault_plan = parse_fault_text(plan["faults"], f"the fault plan served to agent {args.id}")
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)
             with ZenohTransport(session, reliable=not args.best_effort) as transport:
@@ -106,9 +109,13 @@ def main(argv: list[str] | None = None) -> int:
                     summary = {"ticks": report.ticks, "repeated": report.repeated}
                 else:
                     body, lockstep_cpu = _body(args), None
-                    report = run_realtime_agent(
-                        cfg, transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25
-                    )
+                    # the plan judges this agent's receivers in wall-clock time (agent.rtfaults)
+                    with AgentFaults(cfg.agent_id, cfg.neighbours, cfg.run_id, cfg.n_estimates, fault_plan,
+                                     transport) as rt_faults:
+                        report = run_realtime_agent(
+                            cfg, rt_faults.transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25
+                        )
+                        rt_faults.send_ledger()
                     summary = {"steps": report.steps, "realtime": report.totals}
                 usage = process_usage()
     except (AgentError, FetchError) as exc:
