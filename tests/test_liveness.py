@@ -178,10 +178,6 @@ class _Run:
         return self.result
 
 
-def _detections(events, peer, kind):
-    return [e for e in events if e["peer"] == peer and e["event"] == kind]
-
-
 @pytest.fixture
 def settled(paper):
     """The paper's flocking scenario started in formation (headings along v0), realtime.
@@ -212,7 +208,7 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
         endpoint = json.loads((run.out / "connect.json").read_text())["connect"][0]
         replacement = spawn(["-m", "agent", "--id", "3", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"],
                             tmp_path / "replacement", "agent_3")
-        run.wait_for_log("world", "agent 3 back")
+        run.wait_for_log("world", "agent 3 back", 60.0)  # its start-up: imports, a Zenoh session
         result = run.finish()
         assert replacement.wait(30) == 0, log_tail(tmp_path / "replacement")
     finally:
