@@ -24,7 +24,7 @@ import math
 import statistics
 import tomllib
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 import numpy as np
 
@@ -356,6 +356,10 @@ class FaultPlan:
                          self.rules, self.partitions, self.freezes,
                          {**self.table, "seed": self.seed if self.seed is not None else int(seed)})
 
+    def with_run_seed(self, seed: int) -> "FaultPlan":
+        """The plan with the run's seed, whatever its own: a live change keeps the run's seed."""
+        return replace(self, seed=int(seed), table={**self.table, "seed": int(seed)})
+
     def frozen(self, agent: int, t: float) -> bool:
         return any(f.holds(agent, t) for f in self.freezes)
 
@@ -444,12 +448,20 @@ class LinkFates:
         self._u = {s: _Draws((*key, s)) for s in (_LOSS, _LOSS2, _DELAY, _DUP, _DUP_DELAY)}
         self._loss_rule = -1
         self._loss_state = None
+        self._key = key
         self._last_arrival = -math.inf  # FIFO: no copy arrives before the previous one
         self._waiting: deque = deque()  # (seq, copy, t_in, cfg) in the rate limiter's room
         self._busy_until = -math.inf
         self._open: dict[int, dict] = {}  # seq -> {"copies", "delays", "cause"} not yet resolved
         self._resolved: list[tuple[int, Fate]] = []
         self.last_seq = -1
+
+    def reseed(self, seed: int) -> None:
+        """Judge from now on with ``seed``; only before any random decision was drawn."""
+        if any(d._blocks for d in self._u.values()):
+            raise ValueError(f"{self.channel} {self.src}->{self.dst}: decisions already drawn with seed {self._key[0]}")
+        self._key = (int(seed), *self._key[1:])
+        self._u = {s: _Draws((*self._key, s)) for s in self._u}
 
     def arrive(self, seq: int, t: float, plan: FaultPlan, t_sent: float | None = None) -> None:
         """Message ``seq`` enters the link at ``t`` (s); ``t_sent`` is when its sender sent
@@ -563,7 +575,7 @@ class LockstepLink:
 
     def __init__(self, faults: "Faults", channel: str, src: int, dst: int):
         self.faults = faults
-        self.fates = LinkFates(faults.seed, channel, src, dst)
+        self.fates = LinkFates(0 if faults.seed is None else faults.seed, channel, src, dst)
         self._known: dict[int, Fate] = {}
         self._next = 0
         if channel == "sense":
@@ -608,10 +620,11 @@ class Faults:
     """The faults of one lockstep run: the plan in force from tick 0 and every live change
     (a plan in force from a later tick), with one :class:`LockstepLink` per link."""
 
-    def __init__(self, plan: FaultPlan | None, dt: float, seed: int):
+    def __init__(self, plan: FaultPlan | None, dt: float, seed: int | None):
         plan = plan or NO_FAULTS
         self.dt = dt
-        self.seed = plan.seed if plan.seed is not None else int(seed)
+        # None: not known yet (an agent started without a plan); the first live change brings it
+        self.seed = plan.seed if plan.seed is not None else None if seed is None else int(seed)
         self.epochs: list[tuple[int, FaultPlan]] = [(0, plan)]
         self._links: dict[tuple[str, int, int], LockstepLink] = {}
         self._update_active()
@@ -641,6 +654,12 @@ class Faults:
         judged = max((link.horizon for link in self._links.values()), default=-1)
         if judged >= tick:
             raise ValueError(f"messages up to tick {judged} are already judged; cannot change from tick {tick}")
+        if plan is not None and plan.seed is not None and plan.seed != self.seed:
+            if self.seed is not None:
+                raise ValueError(f"the change's seed {plan.seed} is not the run's seed {self.seed}")
+            self.seed = plan.seed
+            for link in self._links.values():
+                link.fates.reseed(plan.seed)
         self.epochs.append((tick, plan or NO_FAULTS))
         self._update_active()
 

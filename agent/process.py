@@ -95,7 +95,7 @@ def run_agent(
     send_command = transport.publisher(keys.command(me))
     transport.declare_token(keys.alive_agent(me))
 
-    faults = faults or Faults(None, cfg.dt, 0)
+    faults = faults or Faults(None, cfg.dt, None)
     # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
     estimates: dict[int, dict] = {j: {} for j in neighbours}
     oldest_useful = {j: 0 for j in neighbours}

@@ -32,7 +32,6 @@ the world puts every link's counts into ``metrics.json`` ``faults``.
 
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import itertools
 import math
@@ -52,11 +51,6 @@ HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edge
 DELAY_SAMPLES = 100_000  # first-copy delays kept per link for the quantiles
 CHANGE_REPEAT_S = 0.02  # a change goes to the agents again until each acknowledged it
 CHANGE_ACK_TIMEOUT_S = 5.0
-
-
-def _with_run_seed(plan: FaultPlan, seed: int) -> FaultPlan:
-    """``plan`` with the run's seed: a live change keeps the run's seed, as in lockstep."""
-    return dataclasses.replace(plan, seed=seed, table={**plan.table, "seed": seed})
 
 
 class RunClock:
@@ -509,7 +503,7 @@ class WorldFaults(RealtimeFaults):
                 tick += 1  # one change per tick: the ledger keys changes by tick
             self.plan = plan or NO_FAULTS
             self.epochs.append({"from_tick": tick, "from_s": t, "plan": self.plan})
-            toml = "" if plan is None else plan_to_toml(_with_run_seed(plan, self.seed))
+            toml = "" if plan is None else plan_to_toml(plan.with_run_seed(self.seed))
             change = {"from_tick": tick, "from_s": t, "acked": set(), "payload": self.codec.fault_change(tick, toml),
                       "deadline": time.monotonic() + CHANGE_ACK_TIMEOUT_S}
             self.in_progress[request_id] = change

@@ -234,6 +234,23 @@ def test_live_change_applies_from_a_tick_and_refuses_the_past():
     assert all(link.fate(k).delivered for k in range(20, 30))
 
 
+def test_a_process_without_a_plan_takes_the_run_seed_from_the_first_change():
+    """An agent started without a plan learns the seed from the change the world sends; it
+    then drops exactly what a process that knew the seed from the start drops."""
+    half = rule(loss={"model": "bernoulli", "p": 0.5})
+    knew, learned = Faults(None, DT, 7), Faults(None, DT, None)
+    links = [f.link("est", 1, 2) for f in (knew, learned)]
+    for link in links:
+        assert all(link.fate(k).delivered for k in range(10))
+    knew.change(10, half.with_run_seed(7))
+    learned.change(10, half.with_run_seed(7))
+    fates = [[link.fate(k).delivered for k in range(10, 200)] for link in links]
+    assert fates[0] == fates[1] and 40 < fates[0].count(False) < 150
+    assert learned.seed == 7
+    with pytest.raises(ValueError, match="the change's seed 8 is not the run's seed 7"):
+        learned.change(300, half.with_run_seed(8))
+
+
 def test_ledger_counts_everything():
     p = rule(loss={"model": "pattern", "every": 5}, duplicate=1.0)
     led = fault_ledger(Faults(p, DT, 1), [("est", 1, 2), ("sense", 0, 1)], 100)

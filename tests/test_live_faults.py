@@ -13,7 +13,8 @@ from tools.launcher import launch_run
 from tools.reference import run_reference
 from world.scenario import scenario_to_toml
 
-CUT = '[faults]\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 1.0 }\n'
+# random loss, so that the run's seed decides which messages go: every process must use it
+HALF = '[faults]\nseed = 99\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 0.5 }\n'
 
 
 def test_live_set_and_clear_apply_from_their_ticks_and_replay_in_the_reference(paper, tmp_path):
@@ -21,7 +22,7 @@ def test_live_set_and_clear_apply_from_their_ticks_and_replay_in_the_reference(p
     source = tmp_path / "scenario.toml"
     source.write_text(scenario_to_toml(scenario))
     plan_file = tmp_path / "cut.toml"
-    plan_file.write_text(CUT)
+    plan_file.write_text(HALF)
     out = tmp_path / "run"
     replies, errors = {}, []
 
@@ -51,7 +52,8 @@ def test_live_set_and_clear_apply_from_their_ticks_and_replay_in_the_reference(p
     ledger = json.loads((out / "metrics.json").read_text())["faults"]
     assert [c["from_tick"] for c in ledger["changes"]] == [start, end]
     link = next(r for r in ledger["links"] if (r["channel"], r["from"], r["to"]) == ("est", 1, 2))
-    assert link["dropped"] == {"loss": end - start}
+    assert 0.3 * (end - start) < link["dropped"]["loss"] < 0.7 * (end - start)
+    assert ledger["changes"][0]["plan"]["seed"] == scenario.seed  # the run's, not the request's
     assert all(not r["dropped"] for r in ledger["links"] if r is not link)
     # the recorded changes replay in the reference to the same bytes
     faults = Faults(None, scenario.dt, scenario.seed)

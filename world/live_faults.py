@@ -45,7 +45,8 @@ class LiveFaults:
         plan = None
         if action == "set":
             try:
-                plan = parse_fault_text(text, "zflock fault set", self.n)
+                # a change keeps the run's seed, so every process judges alike
+                plan = parse_fault_text(text, "zflock fault set", self.n).with_run_seed(self.faults.seed)
             except FaultPlanError as exc:
                 return self._record(request_id, action, tick, {"error": str(exc)}), None
         try:
