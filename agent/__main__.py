@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                         raise ValueError("a robot body runs only under the realtime clock")
                     report = run_agent(cfg, transport, faults=faults)
                     lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
-                    summary = {"ticks": report.ticks, "repeated": report.repeated}
+                    summary = {"ticks": report.ticks, "repeated": report.repeated, "lost": report.lost}
                 else:
                     body, lockstep_cpu = _body(args), None
                     report = run_realtime_agent(cfg, transport, body, watchdog_s=watchdog_s or 0.1)

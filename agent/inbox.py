@@ -137,3 +137,23 @@ def applied_commands(actual: list[Command], seqs: list[int | None], held: list[d
         else:
             out.append(store[seq])
     return out
+
+
+def without_lost(use: TickInputs, neighbours: tuple[int, ...], absent: dict[int, int], tick: int) -> TickInputs:
+    """``use`` without the neighbours lost before ``tick``.
+
+    A neighbour absent from tick L (``absent[j] = L``, announced by the world) last counted
+    with its step L - 1, whose estimate is that of tick L: it is left out of the observer
+    sum, and its velocity counts as zero (the world holds it still), from tick L + 1 on."""
+    gone = [k for k, j in enumerate(neighbours) if absent.get(j, tick) < tick]
+    if not gone:
+        return use
+    seqs = list(use.estimates)
+    observed = np.ones(len(neighbours), dtype=bool) if use.observed is None else use.observed.copy()
+    ages = use.ages.copy()
+    for k in gone:
+        seqs[k] = None
+        observed[k] = False
+        ages[k] = -1
+    return replace(use, estimates=tuple(seqs), ages=ages, observed=observed)
+

@@ -4,12 +4,18 @@ It subscribes to its own sensing key, its neighbours' estimate keys and the run'
 fault-change key only, and publishes only its own estimate and command keys. Readiness is proven before tick 0: the agent sends
 HELLO on its estimate key until the run starts, and reports READY to the world once it has
 heard the world's PROBE and a HELLO (or an estimate) from every neighbour.
+
+Liveness (agent/liveness.py): the agent beats from a thread and judges the world by its
+token and heartbeat; when the world is gone it commands (v, w) = (0, 0) and ends. When the
+world announces a neighbour lost (AGENT_LOST, absent from tick L), the agent stops waiting
+for its estimates and leaves it out of its sums from tick L + 1.
 """
 
 from __future__ import annotations
 
 import os
 import queue
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -18,8 +24,9 @@ import numpy as np
 
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
-from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
-from agent.lifecycle import Presence, cpu_times
+from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for, still_command, without_lost
+from agent.lifecycle import cpu_times
+from agent.liveness import Heartbeat, Liveness
 from agent.step import agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
@@ -27,6 +34,9 @@ from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
 SENSE = "sense"
 WORLD_TOKEN = "world-token"
 CHANGE = "fault-change"
+# A world that beats no more is frozen after this long: the agent commands (v, w) = (0, 0)
+# and ends (a gone world, token dropped and heartbeat silent, is found in GONE_AFTER_S).
+WORLD_FROZEN_S = 2.0
 
 
 class AgentError(RuntimeError):
@@ -50,6 +60,7 @@ class AgentReport:
     rejected: Counter = field(default_factory=Counter)
     repeated: int = 0  # copies of messages already held or used (lockstep repeats them)
     lockstep_cpu_start: tuple[float, float] | None = None  # cpu_times() when tick 0 began
+    lost: list[dict] = field(default_factory=list)  # agents the world announced lost, as heard
 
 
 def run_agent(
@@ -61,7 +72,7 @@ def run_agent(
     silence_timeout_s: float = 30.0,
     repeat_s: float = 0.02,
     faults: Faults | None = None,
-    token_grace_s: float = 1.0,
+    world_frozen_s: float = WORLD_FROZEN_S,
 ) -> AgentReport:
     """Run one agent until the world says STOP. Raises AgentError on failure.
 
@@ -91,9 +102,31 @@ def run_agent(
     for j in neighbours:
         transport.subscribe(keys.estimate(j), deliver(j))
     transport.watch_tokens(keys.alive_world(), lambda key, alive: inbox.put((WORLD_TOKEN, key, alive)))
+    liveness = Liveness(world_frozen_s)
+
+    def on_world_beat(key: str, payload: bytes) -> None:
+        try:
+            kind, sender, _, _ = codec.decode(payload)
+        except WireError:
+            return
+        if kind is Kind.HEARTBEAT and sender == WORLD_ID:
+            liveness.beat(WORLD_ID, time.monotonic())
+
+    transport.subscribe(keys.world_beat(), on_world_beat)
     send_estimate = transport.publisher(keys.estimate(me))
     send_command = transport.publisher(keys.command(me))
-    transport.declare_token(keys.alive_agent(me))
+    send_beat = transport.publisher(keys.agent_beat(me))
+    beat = codec.heartbeat(me)
+    with Heartbeat(lambda: send_beat(beat)):
+        transport.declare_token(keys.alive_agent(me))
+        return _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, faults,
+                         retry_s, ready_timeout_s, silence_timeout_s, repeat_s)
+
+
+def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, faults,
+              retry_s, ready_timeout_s, silence_timeout_s, repeat_s) -> AgentReport:
+    me = cfg.agent_id
+    neighbours = cfg.neighbours
 
     faults = faults or Faults(None, cfg.dt, 0)
     # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
@@ -101,12 +134,18 @@ def run_agent(
     oldest_useful = {j: 0 for j in neighbours}
     newest_sense = [-1]  # the newest tick whose sensing arrived
     world_seen = False
-    presence = Presence(token_grace_s)
+    absent: dict[int, int] = {}  # agent -> the first tick it is absent from (AGENT_LOST)
+    tick = -1
+    last_estimates = np.asarray(cfg.initial_estimates, dtype=float)
 
     def check_world() -> None:
-        if presence.gone(time.monotonic()) is not None:
+        verdict = liveness.verdict(time.monotonic())
+        if verdict is not None:
+            # what a robot would do: stop (nobody may hear it; a robot body would)
+            send_command(codec.command(still_command(me, max(tick, 0), last_estimates)))
             raise AgentError(
-                f"agent {me}: the world process disappeared (liveliness token dropped, silent for {token_grace_s:g} s)"
+                f"agent {me}: the world is lost at tick {tick} ({verdict.describe()}): "
+                "commanded (v, w) = (0, 0) and ended"
             )
 
     def receive(timeout: float):
@@ -115,16 +154,16 @@ def run_agent(
         nonlocal world_seen
         check_world()
         try:
-            source, key, payload = inbox.get(timeout=presence.wait_limit(timeout, time.monotonic()))
+            source, key, payload = inbox.get(timeout=liveness.wait_limit(timeout, time.monotonic()))
         except queue.Empty:
             check_world()
             raise _Silence from None
         if source == WORLD_TOKEN:
             if payload:
                 world_seen = True
-                presence.heard(WORLD_ID)
+                liveness.token(WORLD_ID, True, time.monotonic())
             elif world_seen:
-                presence.dropped(WORLD_ID, time.monotonic())
+                liveness.token(WORLD_ID, False, time.monotonic())
             return None
         report.keys_received.add(key)
         try:
@@ -144,8 +183,17 @@ def run_agent(
         if sender != expected_sender:
             report.rejected["sender"] += 1
             return None
-        if source == SENSE:
-            presence.heard(WORLD_ID)
+        if source != SENSE and source in absent:
+            return None  # a lost neighbour come back: it is out of the run
+        if kind is Kind.AGENT_LOST:
+            agent, why = body
+            if agent != me and agent not in absent:
+                absent[agent] = tick
+                report.lost.append({"agent": agent, "absent_from_tick": tick, "heard_unix_s": time.time()})
+                if agent in neighbours:
+                    print(f"agent {me}: neighbour {agent} lost ({why}): held still from tick {tick}, "
+                          f"left out of the sums from tick {tick + 1}", file=sys.stderr, flush=True)
+            return None
         if kind is Kind.ESTIMATE:
             if tick < oldest_useful[source] or tick in estimates[source]:
                 report.repeated += 1  # a repeat (or a copy) of a tick already held or used
@@ -231,6 +279,8 @@ def run_agent(
     tick = 0
     while True:
         use = inbox_view.at(tick)
+        if absent:
+            use = without_lost(use, neighbours, absent, tick)
         needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
         deadline = time.monotonic() + silence_timeout_s
         while not all(seq in estimates[j] for j, seq in needed.items()):
@@ -248,6 +298,7 @@ def run_agent(
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
             result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
             state, estimate, command = result.state, result.estimate, result.command
+        last_estimates = command.estimates
         # repeats cover the previous estimate too: a neighbour one tick behind still needs it
         previous = last_sent[-2] if len(last_sent) > 1 else last_sent[0]
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]

@@ -40,6 +40,8 @@ class Kind(IntEnum):
     TIMING = 13  # agent -> world on its command key, realtime: one control step's timing
     REPORT = 14  # agent -> world on its command key, after STOP: the agent's own totals
     POSES = 15  # pose feed (motion capture bridge) -> world in tracker mode
+    HEARTBEAT = 16  # any lockstep process, from a thread, on its beat key: "not stopped"
+    AGENT_LOST = 17  # world -> agents on their sensing keys: [agent, why]; tick: absent from
 
 FAULT_ACTIONS = ("set", "clear", "show")
 
@@ -91,6 +93,15 @@ class Keys:
 
     def alive_agents(self) -> str:
         return f"{self.prefix}/alive/agent/*"
+
+    def agent_beat(self, agent: int) -> str:
+        return f"{self.prefix}/beat/agent/{agent}"
+
+    def agent_beats(self) -> str:
+        return f"{self.prefix}/beat/agent/*"
+
+    def world_beat(self) -> str:
+        return f"{self.prefix}/beat/world"
 
     def everything(self) -> str:
         return f"{self.prefix}/**"
@@ -299,6 +310,13 @@ class Codec:
 
     def fault_reply(self, request_id: str, info: dict) -> bytes:
         return self._pack(Kind.FAULT_REPLY, WORLD_ID, -1, [request_id, info])
+
+    def heartbeat(self, sender: int) -> bytes:
+        return self._pack(Kind.HEARTBEAT, sender, -1, [])
+
+    def agent_lost(self, agent: int, from_tick: int, why: str) -> bytes:
+        return self._pack(Kind.AGENT_LOST, WORLD_ID, from_tick, [agent, why])
+
     def config(self, agent: int, plan: dict) -> bytes:
         """Agent ``agent``'s plan (``{"agent": AgentConfig dict, "clock": ..., ...}``)."""
         return self._pack(Kind.CONFIG, WORLD_ID, agent, [plan])
@@ -340,7 +358,8 @@ class Codec:
         the reason for STOP, the dict for STATUS, CONFIG and REPORT, a Timing or a PoseFrame,
         None for HELLO, PROBE and FAULT_ACK (whose tick is the change's),
         ``(request id, action, plan TOML, from tick)`` for FAULT_REQUEST, the plan TOML for
-        FAULT_CHANGE (tick: from when), and ``(request id, dict)`` for FAULT_REPLY.
+        FAULT_CHANGE (tick: from when), ``(request id, dict)`` for FAULT_REPLY, None for
+        HEARTBEAT and ``(agent, why)`` for AGENT_LOST (tick: the first tick it is absent).
         """
         if len(payload) > MAX_PAYLOAD:
             raise WireError("oversized")
@@ -368,8 +387,13 @@ class Codec:
             raise WireError(f"{kind.name.lower()} body") from exc
 
     def _body(self, kind: Kind, sender: int, tick: int, body: list) -> object:
-        if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK):
+        if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK, Kind.HEARTBEAT):
             return None
+        if kind is Kind.AGENT_LOST:
+            agent, why = body
+            if type(agent) is not int or agent < 1 or not isinstance(why, str):
+                raise WireError("agent lost body")
+            return agent, why
         if kind is Kind.FAULT_REQUEST:
             request_id, action, plan_toml, from_tick = body
             if not (isinstance(request_id, str) and action in FAULT_ACTIONS and isinstance(plan_toml, str)

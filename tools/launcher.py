@@ -32,6 +32,8 @@ from world.scenario import Scenario
 POLL_S = 0.05
 EXIT_GRACE_S = 10.0
 TERM_GRACE_S = 3.0
+LOSS_REPORT_S = 3.0  # on_agent_loss = "continue": how long an agent's exit may wait for the world's word
+NOTICE_S = 5.0  # after the world failed: how long its agents have to notice and end by themselves
 
 
 @dataclass
@@ -170,7 +172,8 @@ def launch_run(
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
-            failure = _supervise(children, world, statuses, codec, on_status, servers)
+            failure = _supervise(children, world, statuses, codec, on_status, servers,
+                                 tolerate_agent_loss=scenario.liveness.on_agent_loss == "continue")
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C): every process of the run was ended"
     finally:
@@ -179,33 +182,84 @@ def launch_run(
     return _finish(out, scenario, children, failure, wall)
 
 
-def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=()) -> str:
+def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), tolerate_agent_loss=False) -> str:
     """Wait for the world to finish and the agents to exit; '' or what went wrong.
 
-    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure. ``servers``
-    (a router, a pose feed) serve the run until they are ended: any exit of theirs before
-    the run's end is a failure, and the run is over without them."""
+    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except,
+    with ``tolerate_agent_loss``, that of an agent the world reports lost (in a STATUS
+    within ``LOSS_REPORT_S``, or in its metrics). ``servers`` (a router, a pose feed) serve
+    the run until they are ended: any exit of theirs before the run's end is a failure,
+    and the run is over without them. When the world fails, its agents get ``NOTICE_S`` to
+    notice and end by themselves (their logs then say what they saw)."""
     world_done_at = None
+    lost: set[str] = set()  # roles the world reported lost
+    exited_at: dict[str, float] = {}
     while True:
         try:
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
-            if kind is Kind.STATUS and on_status is not None:
-                on_status(body | {"processes": process_health(children)})
+            if kind is Kind.STATUS:
+                lost.update(f"agent {i}" for i in body.get("lost_agents", ()))
+                if on_status is not None and "t" in body:
+                    on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
             pass
+        if world_done_at is None and world.popen.poll() == 0:
+            world_done_at = time.monotonic()
+            lost.update(_reported_lost(world))
         for child in children:
             rc = child.popen.poll()
-            if rc is not None and (rc != 0 or child in servers):
-                detail = child.last_error_line()
-                return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
-        if world.popen.poll() == 0:
-            world_done_at = world_done_at or time.monotonic()
-            if all(c.popen.poll() is not None for c in children if c not in servers):
+            if rc is None or (rc == 0 and child not in servers) or child.role in lost:
+                continue
+            if tolerate_agent_loss and child.role.startswith("agent ") and world.popen.poll() is None:
+                if time.monotonic() - exited_at.setdefault(child.role, time.monotonic()) < LOSS_REPORT_S:
+                    continue  # the world decides whether this is a loss it goes on without
+            if child is world:
+                _let_agents_notice(children, servers)
+            detail = child.last_error_line()
+            return f"{child.role} (pid {child.popen.pid}) {_exit_text(rc)}" + (f": {detail}" if detail else "")
+        if world_done_at is not None:
+            if all(c.popen.poll() is not None or c.role in lost for c in children if c not in servers):
                 return ""
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
-                late = [c.role for c in children if c.popen.poll() is None and c not in servers]
+                late = [c.role for c in children if c.popen.poll() is None and c not in servers and c.role not in lost]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
+
+
+def _exit_text(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with code {rc}"
+
+
+def _reported_lost(world: Child) -> set[str]:
+    """The agents the world's metrics.json (next to its log folder) records as lost."""
+    try:
+        metrics = json.loads((world.log.parent.parent / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return set()
+    return {f"agent {loss['agent']}" for loss in metrics.get("lost_agents", ())}
+
+
+def _let_agents_notice(children: list[Child], servers) -> None:
+    """Wait up to NOTICE_S for the running agents (not stopped ones) to end by themselves."""
+    deadline = time.monotonic() + NOTICE_S
+    while time.monotonic() < deadline:
+        running = [c for c in children if c not in servers and c.popen.poll() is None and not _stopped(c.popen.pid)]
+        if not running:
+            return
+        time.sleep(POLL_S)
+
+
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (SIGSTOP); False where there is no procfs."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (OSError, IndexError):
+        return False
 
 
 def process_health(children: list[Child]) -> dict[str, str]:
@@ -218,6 +272,7 @@ def _end_all(children: list[Child]) -> None:
     live = [c for c in children if c.popen.poll() is None]
     for c in live:
         _signal_group(c.popen, signal.SIGTERM)
+        _signal_group(c.popen, signal.SIGCONT)  # a stopped child handles SIGTERM only once continued
     deadline = time.monotonic() + TERM_GRACE_S
     for c in live:
         try:
@@ -248,7 +303,9 @@ def _finish(out: Path, scenario: Scenario, children: list[Child], failure: str, 
     metrics["rejected_messages"] = rejected | {"total": total}
     cpu["launcher"] = time.process_time()
     metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
-        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in children
+        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode}
+        | ({"last_error": c.last_error_line()} if c.popen.returncode else {})
+        for c in children
     ]
     for p in metrics["processes"]:
         if p["role"] in cpu:

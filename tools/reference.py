@@ -12,8 +12,12 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from agent.faults import Faults, fault_ledger, run_links
-from agent.inbox import AgentInbox, CommandInbox, applied_commands, frozen_beat, neighbour_arrays, sensing_for
+from agent.inbox import (
+    AgentInbox, CommandInbox, applied_commands, frozen_beat, neighbour_arrays, sensing_for, still_command, without_lost,
+)
 from agent.step import agent_step, initial_state, outgoing_estimate
 from world.model import WorldModel
 from world.record import Recorder, prepare_run_folder, write_results
@@ -28,12 +32,17 @@ def run_reference(
     run_id: str = "reference",
     progress=None,
     faults: Faults | None = None,
+    lost: dict[int, int] | None = None,
 ) -> tuple[dict, Recorder]:
     """Run ``scenario`` in this process; write the run folder when ``out`` is given.
 
     ``progress`` is called as ``progress(tick, ticks)`` now and then, if given. ``faults``
-    replaces the scenario's own fault plan (e.g. one with live changes to replay).
+    replaces the scenario's own fault plan (e.g. one with live changes to replay). ``lost``
+    (agent -> tick L) replays the losses of a lockstep run under ``on_agent_loss =
+    "continue"``: agent i computes no more from tick L, its robot is held still, and its
+    neighbours leave it out from tick L + 1 (as in the world and agent processes).
     """
+    lost = lost or {}
     start = time.perf_counter()
     if out is not None:
         scenario = prepare_run_folder(out, scenario, run_id, "reference")
@@ -61,7 +70,12 @@ def run_reference(
             oldest = [tick + 1] * scenario.n  # per sender, the oldest estimate still held by someone
             for i, cfg in enumerate(configs):
                 sensed[i][tick] = sensings[i]
-                use = inboxes[i].at(tick)
+                if lost.get(i + 1, tick + 1) <= tick:
+                    previous = commands_in[i].get(lost[i + 1] - 1)
+                    estimates = np.zeros((scenario.n_estimates, 2)) if previous is None else previous.estimates
+                    commands.append(still_command(i + 1, tick, estimates))
+                    continue
+                use = without_lost(inboxes[i].at(tick), cfg.neighbours, lost, tick)
                 for j, seq in zip(cfg.neighbours, use.estimates):
                     oldest[j - 1] = min(oldest[j - 1], 0 if seq is None else seq)
                 if use.frozen:
@@ -76,7 +90,8 @@ def run_reference(
                 commands_in[i][tick] = command
                 commands.append(command)
                 oldest_sense[i] = use.sense
-            applied_ticks = command_inbox.at(tick)
+            applied_ticks = [None if lost.get(i + 1, tick + 1) <= tick else seq
+                             for i, seq in enumerate(command_inbox.at(tick))]
             inputs = world.inputs_of(applied_commands(commands, applied_ticks, commands_in))
             if tick % PRUNE_EVERY == 0:
                 for i, seq in enumerate(applied_ticks):

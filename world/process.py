@@ -4,6 +4,13 @@ Tick k+1 starts only after every agent's command of tick k has arrived. Before t
 world PROBEs every agent's sensing key until that agent answers READY (which it does only
 once it has heard the world and all its neighbours): when all are READY, every route of the
 run is proven to exist.
+
+Liveness (agent/liveness.py): every agent beats from a thread; an agent whose token
+dropped and whose heartbeat stopped is gone, one whose heartbeat stopped is frozen. The
+scenario's ``[liveness]`` policy then ends the run (``abort``) or goes on without the agent
+(``continue``): the world chooses the tick L it is absent from (the tick whose commands it
+is collecting), holds that robot still from L on, announces L to every agent (they leave it
+out of their sums from L + 1, see :func:`agent.inbox.without_lost`) and records the loss.
 """
 
 from __future__ import annotations
@@ -17,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.faults import Faults, fault_ledger, run_links
-from agent.inbox import CommandInbox, applied_commands
+from agent.inbox import CommandInbox, applied_commands, still_command
 from agent.lifecycle import cpu_since, cpu_times
-from agent.lifecycle import Presence
+from agent.liveness import Heartbeat, Liveness, Verdict, wall_of
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -39,6 +46,12 @@ class _Silence(Exception):
     pass
 
 
+class _Lost(Exception):
+    def __init__(self, verdict: Verdict):
+        super().__init__(verdict.describe())
+        self.verdict = verdict
+
+
 def run_world(
     scenario: Scenario,
     transport: Transport,
@@ -51,7 +64,6 @@ def run_world(
     status_every_s: float = 0.25,
     departure_timeout_s: float = 10.0,
     repeat_s: float = 0.02,
-    token_grace_s: float = 1.0,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
@@ -76,37 +88,56 @@ def run_world(
         transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
     transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
     transport.subscribe(keys.fault_requests(), lambda key, payload: inbox.put((CONTROL, payload)))
+    liveness = Liveness(scenario.liveness.frozen_after_s)
+
+    def on_beat(key: str, payload: bytes) -> None:
+        agent = int(key.rsplit("/", 1)[1])
+        try:
+            kind, sender, _, _ = codec.decode(payload)
+        except WireError:
+            return
+        if kind is Kind.HEARTBEAT and sender == agent and agent not in lost:
+            liveness.beat(agent, time.monotonic())
+
+    transport.subscribe(keys.agent_beats(), on_beat)
     send_sense = {i: transport.publisher(keys.sense(i)) for i in agent_ids}
     send_status = transport.publisher(keys.status())
     send_change = transport.publisher(keys.fault_changes())
     send_reply = transport.publisher(keys.fault_replies())
+    send_beat = transport.publisher(keys.world_beat())
+    beat = codec.heartbeat(0)
+    heartbeat = Heartbeat(lambda: send_beat(beat)).start()
     transport.declare_token(keys.alive_world())
 
     alive: set[int] = set()
-    presence = Presence(token_grace_s)
     ready: dict[int, int] = {}
+    lost: dict[int, int] = {}  # agent -> the first tick it is absent from (policy "continue")
+    losses: list[dict] = []  # what metrics.json records of each loss
 
-    def check_presence() -> None:
-        gone = presence.gone(time.monotonic())
-        if gone is not None:
-            raise WorldError(f"agent {gone} disappeared (liveliness token dropped, silent for {token_grace_s:g} s)")
+    def check_liveness() -> None:
+        verdict = liveness.verdict(time.monotonic())
+        if verdict is not None:
+            liveness.forget(verdict.peer)
+            raise _Lost(verdict)
 
     def receive(timeout: float):
-        check_presence()
+        check_liveness()
         try:
-            source, payload = inbox.get(timeout=presence.wait_limit(timeout, time.monotonic()))
+            source, payload = inbox.get(timeout=liveness.wait_limit(timeout, time.monotonic()))
         except queue.Empty:
-            check_presence()
+            check_liveness()
             raise _Silence from None
         if source == TOKEN:
             key, is_alive = payload
             agent = int(key.rsplit("/", 1)[1])
+            if agent in lost:
+                return None
             if is_alive:
                 alive.add(agent)
-                presence.heard(agent)
+                liveness.token(agent, True, time.monotonic())
             elif agent in alive:
                 alive.discard(agent)
-                presence.dropped(agent, time.monotonic())
+                liveness.token(agent, False, time.monotonic())
             return None
         try:
             kind, sender, tick, body = codec.decode(payload)
@@ -124,8 +155,47 @@ def run_world(
         if sender != source:
             rejected["sender"] += 1
             return None
-        presence.heard(sender)
+        if sender in lost:
+            return None
         return kind, sender, tick, body
+
+    def record_loss(verdict: Verdict, tick: int) -> str:
+        """Record the loss of an agent found at ``tick``; returns the report line."""
+        losses.append({
+            "agent": verdict.peer,
+            "tick": tick,
+            "how": verdict.how,
+            "detail": verdict.describe(),
+            "detected_unix_s": wall_of(verdict.detected_at),
+            # the agent died after its last heartbeat: this bounds the detection latency
+            "silent_before_detection_s": verdict.detected_at - verdict.last_heard_at,
+            "token_drop_to_detection_s": None if verdict.token_dropped_at is None
+            else verdict.detected_at - verdict.token_dropped_at,
+        })
+        return f"agent {verdict.peer} lost at tick {tick} ({verdict.describe()})"
+
+    announcements: list[bytes] = []  # every AGENT_LOST sent, repeated with the sensing
+
+    def go_on_without(verdict: Verdict, tick: int) -> None:
+        """Policy "continue": agent ``verdict.peer`` is absent from ``tick`` on. Raises
+        WorldError under "abort", or when no agent would be left."""
+        line = record_loss(verdict, tick)
+        if scenario.liveness.on_agent_loss != "continue" or len(lost) + 1 == n:
+            raise WorldError(line)
+        j = verdict.peer
+        lost[j] = tick
+        alive.discard(j)
+        last_estimates[j] = previous[j - 1].estimates if previous else np.zeros((scenario.n_estimates, 2))
+        announcements.append(codec.agent_lost(j, tick, verdict.describe()))
+        for i in agent_ids:
+            if i not in lost:
+                send_sense[i](announcements[-1])
+        send_sense[j](codec.stop(tick, f"dropped from the run at tick {tick}: {verdict.describe()}"))
+        send_status(codec.status(tick, {"tick": tick, "ticks": scenario.ticks, "lost_agents": sorted(lost)}))
+        print(f"world: {line}: going on without it (held still from tick {tick})", flush=True)
+
+    last_estimates: dict[int, np.ndarray] = {}
+    previous: list | None = None  # the commands of the last tick done
 
     start = time.perf_counter()
     failure = None
@@ -166,10 +236,13 @@ def run_world(
             change = codec.fault_change(from_tick, plan_toml)
             acked: set[int] = set()
             silent_until = time.monotonic() + silence_timeout_s
-            while len(acked) < n:
+            while len(acked | set(lost)) < n:
                 send_change(change)
                 try:
                     msg = receive(repeat_s)
+                except _Lost as exc:
+                    go_on_without(exc.verdict, tick)
+                    continue
                 except _Silence:
                     if time.monotonic() >= silent_until:
                         raise WorldError(f"tick {from_tick}: agents {sorted(set(agent_ids) - acked)} "
@@ -184,18 +257,23 @@ def run_world(
                 if change is not None:
                     distribute(*change)
                 send_reply(codec.fault_reply(request[0], reply))
-            sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick))}
+            sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick)) if i not in lost}
             for i, payload in sent.items():
                 send_sense[i](payload)
             silent_until = time.monotonic() + silence_timeout_s
-            while not all(tick in c for c in commands):
+            while not all(tick in commands[i - 1] for i in agent_ids if i not in lost):
                 try:
                     msg = receive(max(0.0, min(repeat_s, silent_until - time.monotonic())))
+                except _Lost as exc:
+                    go_on_without(exc.verdict, tick)
+                    continue
                 except _Silence:
-                    missing = [i for i in agent_ids if tick not in commands[i - 1]]
+                    missing = [i for i in agent_ids if tick not in commands[i - 1] and i not in lost]
                     if time.monotonic() >= silent_until:
                         raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
                     for i in missing:
+                        for payload in announcements:
+                            send_sense[i](payload)
                         send_sense[i](sent[i])
                     continue
                 if msg is None:
@@ -206,19 +284,24 @@ def run_world(
                     silent_until = time.monotonic() + silence_timeout_s
                 elif kind is Kind.COMMAND:
                     repeated += 1  # agents repeat their last command while they wait
-            ordered = [c[tick] for c in commands]
-            use = command_inbox.at(tick)
+            ordered = [still_command(i, tick, last_estimates[i]) if i in lost else commands[i - 1][tick]
+                       for i in agent_ids]
+            use = [None if i in lost else seq for i, seq in zip(agent_ids, command_inbox.at(tick))]
             inputs = world.inputs_of(applied_commands(ordered, use, commands))
+            previous = ordered
             for i, seq in enumerate(use):
                 commands[i] = {t: c for t, c in commands[i].items() if seq is None or t >= seq}
             recorder.record(tick, ordered, inputs)
             world.advance(inputs)
             now = time.perf_counter()
             if now - last_status >= status_every_s:
-                send_status(codec.status(tick, _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))))
+                status = _status(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))
+                send_status(codec.status(tick, status | ({"lost_agents": sorted(lost)} if lost else {})))
                 last_status = now
         loop_s = time.perf_counter() - loop_start
         loop_cpu = cpu_since(loop_cpu_start)
+    except _Lost as exc:  # before the run ticks, or while the last change is distributed
+        failure = record_loss(exc.verdict, tick)
     except WorldError as exc:
         failure = str(exc)
     finally:
@@ -230,11 +313,14 @@ def run_world(
             send_reply(codec.fault_reply(request[0], {"error": f"the run ended at tick {tick} before tick {request[3]}"}))
         recorder.close()
 
+    # a lost agent (a frozen one keeps its token for the Zenoh lease) is not waited for
+    alive.difference_update(loss["agent"] for loss in losses)
     _await_departures(inbox, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
+    heartbeat.stop()
 
     if failure is not None:
         if recorder.count > 0:
-            write_results(out, scenario, recorder, {"status": "failed", "failure": failure})
+            write_results(out, scenario, recorder, {"status": "failed", "failure": failure, "lost_agents": losses})
         raise WorldError(failure)
     extra = {
         "status": "ok",
@@ -247,6 +333,8 @@ def run_world(
         "speedup_over_realtime": scenario.duration / loop_s,
         "rejected_messages": dict(rejected),
         "repeated_messages": repeated,
+        "on_agent_loss": scenario.liveness.on_agent_loss,
+        "lost_agents": losses,
         "processes": [{"role": "world", "pid": os.getpid(), "cpu_s": time.process_time()}]
         + [{"role": f"agent {i}", "pid": ready[i]} for i in agent_ids],
     }

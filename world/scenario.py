@@ -45,6 +45,26 @@ class RealtimeRates:
     watchdog_s: float = 0.1
 
 
+AGENT_LOSS_POLICIES = ("abort", "continue")
+MIN_FROZEN_AFTER_S = 0.05  # five heartbeats (agent/liveness.py)
+
+
+@dataclass(frozen=True)
+class LivenessPolicy:
+    """What a lockstep run does when an agent is lost (killed, or frozen).
+
+    Attributes
+    ----------
+    on_agent_loss : ``"abort"`` ends the run with a report naming the agent; ``"continue"``
+        goes on without it: the world holds that robot still (v = w = 0) and its neighbours
+        leave it out of their sums, from a tick the world chooses and announces.
+    frozen_after_s : an agent whose heartbeat is silent this long is frozen, s.
+    """
+
+    on_agent_loss: str = "abort"
+    frozen_after_s: float = 0.3
+
+
 class ScenarioError(ValueError):
     """An invalid scenario; the message is one line: ``file: field: problem``."""
 
@@ -109,6 +129,7 @@ class Scenario:
     warnings: tuple[str, ...] = field(default=())
     faults: FaultPlan | None = None
     realtime: RealtimeRates = field(default=RealtimeRates())
+    liveness: LivenessPolicy = field(default=LivenessPolicy())
 
     @property
     def n(self) -> int:
@@ -572,6 +593,16 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         watchdog_s=rt.number("watchdog_s", RealtimeRates.watchdog_s, positive=True),
     )
     rt.reject_unknown()
+    live = top.table("liveness", required=False)
+    liveness = LivenessPolicy(
+        on_agent_loss=live.string("on_agent_loss", LivenessPolicy.on_agent_loss, AGENT_LOSS_POLICIES),
+        frozen_after_s=live.number("frozen_after_s", LivenessPolicy.frozen_after_s, positive=True),
+    )
+    if liveness.frozen_after_s < MIN_FROZEN_AFTER_S:
+        raise live.fail(
+            "frozen_after_s", f"{liveness.frozen_after_s:g} s is under {MIN_FROZEN_AFTER_S:g} s (five heartbeats)"
+        )
+    live.reject_unknown()
     top.reject_unknown()
 
     scenario = Scenario(
@@ -606,6 +637,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         warnings=tuple(warnings),
         faults=faults,
         realtime=realtime,
+        liveness=liveness,
     )
     if law == "target":
         scenario = _replace(scenario, warnings=scenario.warnings + _target_warnings(scenario))
@@ -769,6 +801,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         data["noise"] = {f.name: getattr(s.noise, f.name) for f in fields(s.noise)}
     if s.clock == "realtime" or s.realtime != RealtimeRates():
         data["realtime"] = {f.name: getattr(s.realtime, f.name) for f in fields(s.realtime)}
+    if s.liveness != LivenessPolicy():
+        data["liveness"] = _fields(s.liveness)
     return data
 
 

@@ -1,0 +1,133 @@
+"""Liveness in lockstep: heartbeats from a thread, and the judgement of a peer's silence.
+
+Every lockstep process publishes a heartbeat from its own thread every ``HEARTBEAT_S``. A
+process stopped by SIGSTOP (or by a debugger) stops all its threads, so its heartbeat
+stops; a process that is merely slow (a long step, a loaded machine) still beats, because
+its heartbeat thread needs only a few microseconds of CPU per beat. The receivers judge:
+
+* *gone*: the peer's liveliness token dropped and no heartbeat came for ``gone_after_s``
+  (a transient token drop, as Zenoh makes when routes change under load, comes with
+  heartbeats that keep arriving, so it is not a death);
+* *frozen*: no heartbeat for ``frozen_after_s``, token or not.
+
+The receiver guards against its own stalls: if it could not look for longer than
+``frozen_after_s / 2`` (it was itself stopped or starved), the silences it measured are its
+own, and every peer's clock restarts.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+HEARTBEAT_S = 0.01
+GONE_AFTER_S = 0.03  # token dropped and three heartbeats missed
+
+
+class Heartbeat:
+    """A daemon thread calling ``send()`` every ``period_s`` until :meth:`stop`."""
+
+    def __init__(self, send: Callable[[], None], period_s: float = HEARTBEAT_S):
+        self._send = send
+        self._period = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
+
+    def start(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._send()
+            except Exception:  # the transport was closed under it: the process is ending
+                return
+            self._stop.wait(self._period)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def __enter__(self) -> "Heartbeat":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A peer judged lost: ``how`` is ``"gone"`` or ``"frozen"``; times are monotonic s."""
+
+    peer: int
+    how: str
+    detected_at: float
+    last_heard_at: float
+    token_dropped_at: float | None
+
+    def describe(self) -> str:
+        silent = self.detected_at - self.last_heard_at
+        if self.how == "gone":
+            return f"liveliness token dropped and no heartbeat for {silent * 1000:.0f} ms"
+        return f"frozen: no heartbeat for {silent:.2f} s"
+
+
+class Liveness:
+    """Heartbeats and token changes of a set of peers, and the verdicts they call for.
+
+    ``beat`` may be called from any thread (one assignment per call). Peers are judged
+    only once they have beaten or shown a token."""
+
+    def __init__(self, frozen_after_s: float, gone_after_s: float = GONE_AFTER_S):
+        self.frozen_after_s = frozen_after_s
+        self.gone_after_s = gone_after_s
+        self._beats: dict[int, float] = {}
+        self._dropped: dict[int, float] = {}
+        self._looked = None
+
+    def beat(self, peer: int, now: float) -> None:
+        self._beats[peer] = now
+
+    def token(self, peer: int, alive: bool, now: float) -> None:
+        if alive:
+            self._dropped.pop(peer, None)
+            self._beats.setdefault(peer, now)
+        else:
+            self._dropped.setdefault(peer, now)
+
+    def forget(self, peer: int) -> None:
+        """Judge ``peer`` no more (it was declared lost, or it left)."""
+        self._beats.pop(peer, None)
+        self._dropped.pop(peer, None)
+
+    def verdict(self, now: float) -> Verdict | None:
+        """The first peer found lost at ``now``, or None."""
+        if self._looked is not None and now - self._looked > self.frozen_after_s / 2:
+            for peer in list(self._beats):
+                self._beats[peer] = now
+        self._looked = now
+        for peer, dropped in list(self._dropped.items()):
+            last = self._beats.get(peer, dropped)
+            if now - last >= self.gone_after_s:
+                return Verdict(peer, "gone", now, last, dropped)
+        for peer, last in list(self._beats.items()):
+            if now - last >= self.frozen_after_s:
+                return Verdict(peer, "frozen", now, last, self._dropped.get(peer))
+        return None
+
+    def wait_limit(self, timeout: float, now: float) -> float:
+        """``timeout`` shortened so that the next possible verdict is looked for in time."""
+        due = [self._beats.get(p, t) + self.gone_after_s for p, t in self._dropped.items()]
+        due += [t + self.frozen_after_s for t in self._beats.values()]
+        if not due:
+            return timeout
+        return max(0.0, min(timeout, min(due) - now + 1e-4))
+
+
+def wall_of(monotonic_s: float) -> float:
+    """A monotonic time as Unix time (s), for records read by people and other hosts."""
+    return time.time() - (time.monotonic() - monotonic_s)
