@@ -131,7 +131,10 @@ def main(argv: list[str] | None = None) -> int:
         "lockstep_cpu_s": lockstep_cpu,
     }
     print(json.dumps(summary), flush=True)
-    return 0 if report.stop_reason == "end of run" else 1
+    if report.stop_reason != "end of run":
+        print(f"agent {cfg.agent_id}: the world stopped the run: {report.stop_reason}", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
