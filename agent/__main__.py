@@ -20,7 +20,9 @@ from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_
 from agent.process import AgentError, run_agent
 from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
-from agent.transport import ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
+from agent.transport import (
+    ZenohTransport, add_zenoh_arguments, unreachable_line, zenoh_config_from_args, zenoh_error_line,
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     # A robot may boot before its router, and a TLS handshake on a loaded host can fail
     # once: keep connecting for as long as the agent waits for a world.
     conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))
-    body = None
+    body, usage = None, None
     try:
         with zenoh.open(conf) as session:
             if cfg is None:
@@ -114,8 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
     except zenoh.ZError as exc:
-        print(f"{name}: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
-        return 1
+        if cfg is not None:
+            name = f"agent {cfg.agent_id}"
+        if usage is None:
+            unreachable = unreachable_line(exc, name, args.connect, args.wait)
+            print(unreachable or f"{name}: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
+            return 2 if unreachable else 1
+        # the run is over; a link to a frozen (stopped) peer cannot be closed gracefully
+        print(f"{name}: zenoh, closing the session after the run: {zenoh_error_line(exc)}", file=sys.stderr)
     finally:
         if body is not None:
             body.close()

@@ -12,11 +12,15 @@ its heartbeat thread needs only a few microseconds of CPU per beat. The receiver
 
 The receiver guards against its own stalls: if it could not look for longer than
 ``frozen_after_s / 2`` (it was itself stopped or starved), the silences it measured are its
-own, and every peer's clock restarts.
+own, and every peer's clock restarts. With ``corroborate`` (a receiver of many peers) a
+peer is frozen only while another peer was heard within ``frozen_after_s / 2``: when all
+go silent at once, the stall is more likely on the receiving side (its network thread
+starved on a loaded machine) than in every peer together.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -43,7 +47,8 @@ class Heartbeat:
         while not self._stop.is_set():
             try:
                 self._send()
-            except Exception:  # the transport was closed under it: the process is ending
+            except Exception as exc:  # e.g. the transport closed under it as the process ends
+                print(f"heartbeat stopped: {exc!r}", file=sys.stderr, flush=True)
                 return
             self._stop.wait(self._period)
 
@@ -82,9 +87,10 @@ class Liveness:
     ``beat`` may be called from any thread (one assignment per call). Peers are judged
     only once they have beaten or shown a token."""
 
-    def __init__(self, frozen_after_s: float, gone_after_s: float = GONE_AFTER_S):
+    def __init__(self, frozen_after_s: float, gone_after_s: float = GONE_AFTER_S, corroborate: bool = False):
         self.frozen_after_s = frozen_after_s
         self.gone_after_s = gone_after_s
+        self.corroborate = corroborate
         self._beats: dict[int, float] = {}
         self._dropped: dict[int, float] = {}
         self._looked = None
@@ -114,15 +120,20 @@ class Liveness:
             last = self._beats.get(peer, dropped)
             if now - last >= self.gone_after_s:
                 return Verdict(peer, "gone", now, last, dropped)
-        for peer, last in list(self._beats.items()):
-            if now - last >= self.frozen_after_s:
+        beats = list(self._beats.items())
+        for peer, last in beats:
+            if now - last >= self.frozen_after_s and self._others_heard(peer, beats, now):
                 return Verdict(peer, "frozen", now, last, self._dropped.get(peer))
         return None
+
+    def _others_heard(self, peer: int, beats: list[tuple[int, float]], now: float) -> bool:
+        return not self.corroborate or any(q != peer and now - t < self.frozen_after_s / 2 for q, t in beats)
 
     def wait_limit(self, timeout: float, now: float) -> float:
         """``timeout`` shortened so that the next possible verdict is looked for in time."""
         due = [self._beats.get(p, t) + self.gone_after_s for p, t in self._dropped.items()]
         due += [t + self.frozen_after_s for t in self._beats.values()]
+        due = [d for d in due if d > now]  # those past were looked at (not corroborated)
         if not due:
             return timeout
         return max(0.0, min(timeout, min(due) - now + 1e-4))

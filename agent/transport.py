@@ -72,6 +72,15 @@ def zenoh_config_from_args(args) -> zenoh.Config:
     return zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
 
 
+def unreachable_line(exc: Exception, name: str, connect: list[str] | None, wait_s: float) -> str | None:
+    """The one line for a Zenoh client that could reach none of its endpoints (bad
+    input: the caller exits 2), or None when ``exc`` is another error."""
+    if "Unable to connect" not in str(exc):
+        return None
+    where = ", ".join(connect or []) or "the configured endpoints"
+    return f"{name}: cannot reach {where} within {wait_s:g} s (is the router or world running there?)"
+
+
 def zenoh_error_line(exc: Exception) -> str:
     """A Zenoh error as one readable line: without the Rust source locations it carries."""
     text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc))

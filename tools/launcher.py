@@ -187,7 +187,7 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
 
     Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except,
     with ``tolerate_agent_loss``, that of an agent the world reports lost (in a STATUS
-    within ``LOSS_REPORT_S``, or in its metrics). ``servers`` (a router, a pose feed) serve
+    within ``LOSS_REPORT_S``, or in its metrics), which is then ended. ``servers`` (a router, a pose feed) serve
     the run until they are ended: any exit of theirs before the run's end is a failure,
     and the run is over without them. When the world fails, its agents get ``NOTICE_S`` to
     notice and end by themselves (their logs then say what they saw)."""
@@ -199,7 +199,13 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
             if kind is Kind.STATUS:
-                lost.update(f"agent {i}" for i in body.get("lost_agents", ()))
+                newly = {f"agent {i}" for i in body.get("lost_agents", ())} - lost
+                lost.update(newly)
+                for child in children:
+                    # out of the run; a stopped one would block its peers' publishers once
+                    # their socket buffers to it fill up (until the Zenoh lease ends)
+                    if child.role in newly and child.popen.poll() is None:
+                        _signal_group(child.popen, signal.SIGKILL)
                 if on_status is not None and "t" in body:
                     on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):

@@ -11,14 +11,14 @@ import zenoh
 
 from agent.faults import FaultPlanError, load_fault_plan
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
+from agent.transport import add_zenoh_arguments, unreachable_line, zenoh_config_from_args, zenoh_error_line
 from agent.wire import POSE_FEED_KEY
 from world.process import WorldError
 from world.scenario import CLOCKS, ScenarioError, load_scenario
 from tools.launcher import new_run_id
 from world.serve import serve_world
 
-CONNECT_TIMEOUT_MS = 30_000
+CONNECT_TIMEOUT_S = 30.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"tracker mode (realtime): poses from this pose-feed key (default {POSE_FEED_KEY})",
     )
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
+    parser.add_argument("--wait", type=float, default=CONNECT_TIMEOUT_S, help="seconds to try the --connect endpoints")
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
@@ -60,16 +61,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
     conf = zenoh_config_from_args(args)
     # A router may start after the world, and a TLS handshake on a loaded host can fail once.
-    conf.insert_json5("connect/timeout_ms", json.dumps(CONNECT_TIMEOUT_MS))
+    conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))
+    metrics = None
     try:
         with zenoh.open(conf) as session:
-            serve_world(scenario, session, run_id, out, tracker_key=args.tracker)
+            metrics = serve_world(scenario, session, run_id, out, tracker_key=args.tracker)
     except WorldError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1
     except zenoh.ZError as exc:
-        print(f"world: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
-        return 1
+        if metrics is not None:
+            # the run is over; a link to a frozen (stopped) agent cannot be closed gracefully
+            print(f"world: zenoh, closing the session after the run: {zenoh_error_line(exc)}", file=sys.stderr)
+            return 0
+        unreachable = unreachable_line(exc, "world", args.connect, args.wait)
+        print(unreachable or f"world: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
+        return 2 if unreachable else 1
     return 0
 
 

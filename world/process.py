@@ -88,7 +88,8 @@ def run_world(
         transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
     transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
     transport.subscribe(keys.fault_requests(), lambda key, payload: inbox.put((CONTROL, payload)))
-    liveness = Liveness(scenario.liveness.frozen_after_s)
+    liveness = Liveness(scenario.liveness.frozen_after_s, corroborate=True)
+    lost: dict[int, int] = {}  # agent -> the first tick it is absent from (policy "continue")
 
     def on_beat(key: str, payload: bytes) -> None:
         agent = int(key.rsplit("/", 1)[1])
@@ -111,7 +112,6 @@ def run_world(
 
     alive: set[int] = set()
     ready: dict[int, int] = {}
-    lost: dict[int, int] = {}  # agent -> the first tick it is absent from (policy "continue")
     losses: list[dict] = []  # what metrics.json records of each loss
 
     def check_liveness() -> None:

@@ -62,7 +62,7 @@ class LivenessPolicy:
     """
 
     on_agent_loss: str = "abort"
-    frozen_after_s: float = 0.3
+    frozen_after_s: float = 0.4
 
 
 class ScenarioError(ValueError):

@@ -24,7 +24,10 @@ import numpy as np
 import zenoh
 
 from agent.lifecycle import die_with_parent, end_on_signals
-from agent.transport import Transport, ZenohTransport, add_zenoh_arguments, zenoh_config_from_args, zenoh_error_line
+from agent.transport import (
+    CLIENT_CONNECT_S, Transport, ZenohTransport, add_zenoh_arguments, unreachable_line, zenoh_config_from_args,
+    zenoh_error_line,
+)
 from agent.wire import POSE_FEED_KEY, Codec, Keys, Kind, PoseFrame, WireError, decode_pose_frame, encode_pose_frame
 from world.kinematics import clamp_inputs, unicycle_step
 from world.process import WorldError
@@ -176,8 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit:
         return 0
     except zenoh.ZError as exc:
-        print(f"pose feed: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
-        return 1
+        unreachable = unreachable_line(exc, "pose feed", args.connect, CLIENT_CONNECT_S)
+        print(unreachable or f"pose feed: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
+        return 2 if unreachable else 1
     return 0
 
 

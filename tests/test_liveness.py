@@ -1,0 +1,309 @@
+"""Liveness in lockstep: the judgement itself, then failures injected on real processes."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.liveness import Heartbeat, Liveness
+from tests.conftest import project_processes, shortened
+from tests.test_launcher import EXACT
+from tools.launcher import launch_run
+from tools.reference import run_reference
+from world.scenario import LivenessPolicy, load_scenario, scenario_to_toml
+
+
+def test_a_dropped_token_with_heartbeats_going_on_is_not_a_death():
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live.beat(3, 10.0)
+    live.token(3, False, 10.001)
+    assert live.verdict(10.02) is None
+    live.beat(3, 10.02)  # a transient drop: the process still beats
+    assert live.verdict(10.045) is None
+    live.token(3, True, 10.05)
+    live.beat(3, 10.06)
+    assert live.verdict(10.2) is None
+
+
+def test_a_dropped_token_and_a_silent_heartbeat_is_gone():
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live.beat(3, 10.0)
+    live.token(3, False, 10.002)
+    assert live.wait_limit(1.0, 10.002) == pytest.approx(0.028, abs=1e-3)
+    assert live.verdict(10.029) is None
+    v = live.verdict(10.031)
+    assert (v.peer, v.how, v.last_heard_at, v.token_dropped_at) == (3, "gone", 10.0, 10.002)
+    assert v.describe() == "liveliness token dropped and no heartbeat for 31 ms"
+
+
+def test_a_silent_heartbeat_with_the_token_still_there_is_frozen():
+    live = Liveness(frozen_after_s=0.3, corroborate=True)
+    for t in np.arange(0.0, 0.11, 0.01):
+        live.beat(2, t)
+        assert live.verdict(t) is None
+    for t in (0.2, 0.3, 0.399):
+        live.beat(4, t)  # another peer is heard meanwhile
+        assert live.verdict(t) is None
+    v = live.verdict(0.401)
+    assert (v.peer, v.how) == (2, "frozen")
+    assert v.describe() == "frozen: no heartbeat for 0.30 s"
+
+
+def test_all_peers_silent_at_once_is_no_freeze_when_corroborating():
+    live = Liveness(frozen_after_s=0.3, corroborate=True)
+    live.beat(2, 0.0)
+    live.beat(4, 0.0)
+    for t in (0.1, 0.2, 0.3, 0.4, 0.5):
+        assert live.verdict(t) is None
+    assert live.wait_limit(1.0, 0.5) == 1.0  # no busy waiting on what was looked at
+    live.beat(4, 0.55)
+    assert live.verdict(0.56).peer == 2
+
+
+def test_its_own_stall_is_not_taken_for_the_peers():
+    """A receiver that could not look for a while (stopped or starved itself) restarts the
+    peers' clocks instead of declaring them frozen."""
+    live = Liveness(frozen_after_s=0.3)
+    live.beat(2, 0.0)
+    assert live.verdict(0.01) is None
+    assert live.verdict(5.0) is None  # nothing looked for 5 s
+    assert live.verdict(5.1) is None and live.verdict(5.2) is None and live.verdict(5.29) is None
+    assert live.verdict(5.31).how == "frozen"
+
+
+def test_peers_are_judged_only_once_heard():
+    live = Liveness(frozen_after_s=0.3)
+    assert live.verdict(100.0) is None and live.wait_limit(2.0, 100.0) == 2.0
+    live.token(4, True, 100.0)
+    assert live.verdict(200.0) is None  # a token alone starts no freeze clock
+    live.token(4, False, 200.0)
+    assert live.verdict(200.031).how == "gone"
+
+
+def test_the_heartbeat_thread_beats_until_stopped():
+    beats = []
+    with Heartbeat(lambda: beats.append(time.monotonic()), period_s=0.005):
+        deadline = time.monotonic() + 10
+        while len(beats) < 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+    count = len(beats)
+    time.sleep(0.02)
+    assert len(beats) == count
+
+
+def test_a_busy_agent_is_not_frozen(monkeypatch):
+    """An agent whose loop is busy for twice the freeze deadline (its heartbeat thread
+    still runs) is not lost: the run ends normally under the strict policy."""
+    import agent.process as agent_process
+    from agent.transport import MemoryBus, MemoryTransport
+    from tools.lattice import lattice_scenario
+    from world.process import run_world
+    from world.scenario import _replace
+
+    scenario, _ = lattice_scenario(5, ticks=40)
+    scenario = _replace(scenario, liveness=LivenessPolicy("abort", 0.3))
+    real_step = agent_process.agent_step
+    busy = []
+
+    def slow_step(cfg, state, sensing, *args, **kwargs):
+        if cfg.agent_id == 2 and sensing.tick == 20:
+            end = time.monotonic() + 0.6
+            while time.monotonic() < end:  # holds the CPU (and the GIL, in turns)
+                pass
+            busy.append(sensing.tick)
+        return real_step(cfg, state, sensing, *args, **kwargs)
+
+    monkeypatch.setattr(agent_process, "agent_step", slow_step)
+    bus, run_id, errors = MemoryBus(), "rbusy", []
+
+    def agent(i: int) -> None:
+        transport = MemoryTransport(bus)
+        try:
+            agent_process.run_agent(scenario.agent_config(i, run_id), transport, silence_timeout_s=10.0)
+        except Exception as exc:  # reported below
+            errors.append(exc)
+        finally:
+            transport.close()
+
+    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(1, scenario.n + 1)]
+    for t in threads:
+        t.start()
+    world = MemoryTransport(bus)
+    try:
+        metrics = run_world(scenario, world, run_id, None, departure_timeout_s=10.0)
+    finally:
+        world.close()
+        for t in threads:
+            t.join(timeout=10.0)
+    assert busy == [20] and not errors
+    assert metrics["status"] == "ok" and metrics["lost_agents"] == []
+
+
+# --- real processes ------------------------------------------------------------------
+
+
+def _signal_agent(i: int, sig: int) -> float:
+    """Send ``sig`` to agent i of the running launch; returns the Unix time just before."""
+    victim = next(p for p in project_processes() if f"agent_{i}.json" in p)
+    at = time.time()
+    os.kill(int(victim.split(":")[0]), sig)
+    return at
+
+
+def _launch(scenario, tmp_path, on_status):
+    source = tmp_path / "s.toml"
+    source.write_text(scenario_to_toml(scenario))
+    result = launch_run(scenario, str(source), tmp_path / "run", on_status=on_status)
+    return result, json.loads((tmp_path / "run" / "metrics.json").read_text())
+
+
+def _summaries(run_dir, agents):
+    return {i: json.loads((run_dir / "logs" / f"agent_{i}.out").read_text()) for i in agents}
+
+
+def test_continue_without_a_killed_and_a_frozen_agent(paper, tmp_path):
+    """kill -9 of agent 3, later SIGSTOP of agent 5: the run completes without them, every
+    process agrees on the tick each is absent from, and the series equals the in-process
+    reference replaying the same losses."""
+    scenario = shortened(paper, 20.0, liveness=LivenessPolicy("continue"))
+    sent = {}
+
+    def on_status(status):
+        if status["tick"] > 50 and 3 not in sent:
+            sent[3] = _signal_agent(3, signal.SIGKILL)
+        elif 3 in status.get("lost_agents", ()) and 5 not in sent:
+            sent[5] = _signal_agent(5, signal.SIGSTOP)
+
+    result, m = _launch(scenario, tmp_path, on_status)
+    assert sent.keys() == {3, 5}, "the run ended before both failures were injected"
+    assert result.ok, result.failure
+    assert m["status"] == "ok" and m["ticks"] == scenario.ticks
+    lost = {loss["agent"]: loss for loss in m["lost_agents"]}
+    assert lost.keys() == {3, 5}
+    assert lost[3]["how"] == "gone" and lost[3]["token_drop_to_detection_s"] is not None
+    assert lost[5]["how"] == "frozen" and lost[5]["silent_before_detection_s"] >= 0.4
+    ticks = {i: loss["tick"] for i, loss in lost.items()}
+    assert 50 < ticks[3] < ticks[5]
+
+    run_dir = tmp_path / "run"
+    for i, summary in _summaries(run_dir, (1, 2, 4)).items():
+        heard = {h["agent"]: h for h in summary["lost"]}
+        assert {j: h["absent_from_tick"] for j, h in heard.items()} == ticks
+        # well inside the old 1 s grace and the Zenoh lease of ~8 s (README: measured)
+        assert heard[3]["heard_unix_s"] - sent[3] < 1.0
+        assert 0.35 <= heard[5]["heard_unix_s"] - sent[5] < 1.5
+        log = (run_dir / "logs" / f"agent_{i}.log").read_text()
+        for j in (3, 5):
+            said = f"neighbour {j} lost" in log
+            assert said == (j - 1 in paper.neighbours(i - 1)), (i, j, log)
+    series = np.load(run_dir / "series.npz")
+    for i, tick in ticks.items():
+        assert np.all(series["inputs"][tick:, i - 1] == 0.0) and np.any(series["inputs"][tick - 1, i - 1] != 0.0)
+    run_reference(scenario, tmp_path / "ref", lost=ticks)
+    ref = np.load(tmp_path / "ref" / "series.npz")
+    for key in EXACT:
+        assert np.array_equal(series[key], ref[key]), f"{key} differs"
+    assert project_processes() == []
+
+
+def test_a_frozen_agent_aborts_the_run_by_name(paper, tmp_path):
+    scenario = shortened(paper, 30.0)
+    assert scenario.liveness.on_agent_loss == "abort"
+    sent = {}
+
+    def on_status(status):
+        if status["tick"] > 50 and not sent:
+            sent[3] = _signal_agent(3, signal.SIGSTOP)
+
+    result, m = _launch(scenario, tmp_path, on_status)
+    assert sent, "the run ended before the test could stop an agent"
+    assert not result.ok
+    assert "agent 3 lost at tick" in result.failure and "frozen: no heartbeat for 0.4" in result.failure
+    assert m["status"] == "failed" and "agent 3 lost" in m["failure"]
+    (loss,) = m["lost_agents"]
+    assert loss["agent"] == 3 and loss["how"] == "frozen"
+    assert 0.35 <= loss["detected_unix_s"] - sent[3] < 1.5
+    assert project_processes() == []
+
+
+def test_a_killed_world_is_noticed_by_its_agents_and_the_log_keeps_all_but_the_last_second(paper, tmp_path):
+    scenario = shortened(paper, 300.0)
+    marks = {}
+
+    def on_status(status):
+        now = time.monotonic()
+        if "first" not in marks:
+            marks["first"] = (now, status["tick"])
+        elif now - marks["first"][0] > 1.2 and "kill" not in marks:
+            world = next(p for p in project_processes() if " -m world " in p)
+            os.kill(int(world.split(":")[0]), signal.SIGKILL)
+            marks["kill"] = now
+
+    result, m = _launch(scenario, tmp_path, on_status)
+    assert "kill" in marks, "the run ended before the test could kill the world"
+    assert not result.ok and result.failure.startswith("world (pid") and "killed by SIGKILL" in result.failure
+    assert m["status"] == "failed"
+    agents = [p for p in m["processes"] if p["role"].startswith("agent ")]
+    assert len(agents) == scenario.n
+    for p in agents:  # each noticed by itself, stopped its robot and ended
+        assert p["exit_code"] == 1, p
+        assert "the world is lost at tick" in p["last_error"] and "commanded (v, w) = (0, 0)" in p["last_error"]
+    assert project_processes() == []
+    # every tick recorded more than a second before the kill is in the raw log
+    with open(tmp_path / "run" / "log.msgpack", "rb") as f:
+        ticks = [r["tick"] for r in msgpack.Unpacker(f)]
+    assert ticks == list(range(len(ticks))) and len(ticks) > marks["first"][1]
+
+
+def test_a_killed_launcher_leaves_the_log_flushed(tmp_path):
+    """kill -9 of ``zflock run``: its children end (PDEATHSIG) and the world closes the log."""
+    import subprocess
+
+    from tests.conftest import children_of
+    from tests.test_cli import SHORT, ZFLOCK
+
+    long_run = tmp_path / "long.toml"
+    long_run.write_text(SHORT.read_text().replace("duration = 2.0", "duration = 600.0"))
+    log = tmp_path / "run" / "log.msgpack"
+    proc = subprocess.Popen([ZFLOCK, "run", str(long_run), "--out", str(tmp_path / "run")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not log.exists() or log.stat().st_size == 0:
+            assert time.monotonic() < deadline, "the run never started ticking"
+            assert proc.poll() is None
+            time.sleep(0.05)
+        kids = children_of(proc.pid)
+        proc.kill()
+        proc.wait()
+        while any(os.path.exists(f"/proc/{k}") and _not_zombie(k) for k in kids):
+            assert time.monotonic() < deadline + 30, "children outlived the launcher"
+            time.sleep(0.05)
+        size_after_exit = log.stat().st_size
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with open(log, "rb") as f:
+        data = f.read()
+    records = list(msgpack.Unpacker(io.BytesIO(data)))
+    assert [r["tick"] for r in records] == list(range(len(records)))
+    # the world closed the file on its way out: it ends on a whole record, nothing pending
+    assert sum(len(msgpack.packb(r)) for r in records) == len(data) == size_after_exit
+
+
+def _not_zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
