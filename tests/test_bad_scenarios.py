@@ -1,6 +1,7 @@
 """A table of malformed scenario files: each is one line naming file, field and problem,
 exit code 2, no traceback, and nothing is started or written."""
 
+import os
 import re
 import subprocess
 import sys
@@ -64,6 +65,9 @@ CASES = [
     ("law-unknown", edit('law = "flocking"', 'law = "herding"'), "law: 'herding' is not one of"),
     ("limits-negative", GOOD + "\n[limits]\nv_max = -1.0\n", "limits.v_max: must be > 0"),
     ("noise-negative", GOOD + "\n[noise]\nheading_std = -0.1\n", "noise.heading_std: must be >= 0"),
+    ("loss-policy", GOOD + '\n[liveness]\non_agent_loss = "ignore"\n', 'liveness.on_agent_loss: \'ignore\' is not one of abort, continue'),
+    ("frozen-too-short", GOOD + "\n[liveness]\nfrozen_after_s = 0.01\n", r"liveness.frozen_after_s: 0.01 s is under 0.05 s"),
+    ("liveness-unknown", GOOD + "\n[liveness]\nlease = 1.0\n", "liveness.lease: unknown key"),
 ]
 
 runner = CliRunner()
@@ -101,3 +105,38 @@ def test_unreadable_scenario_is_one_line(tmp_path):
     result = runner.invoke(app, ["check", str(tmp_path)])  # a directory
     assert result.exit_code == 2
     assert result.output.strip().startswith(f"error: {tmp_path}: cannot read")
+
+
+
+def _unreadable_file(tmp_path: Path) -> Path:
+    """A file this process may not read: mode 000 for a user; for root (who reads any
+    mode) a write-only sysfs file, which the kernel refuses to open for reading."""
+    if os.geteuid() != 0:
+        path = tmp_path / "s.toml"
+        path.write_text(GOOD)
+        path.chmod(0)
+        return path
+    for candidate in ("/sys/bus/pci/rescan", "/sys/class/zram-control/hot_remove"):
+        if os.path.exists(candidate):
+            return Path(candidate)
+    pytest.skip("root, and no write-only sysfs file to stand for an unreadable scenario")
+
+
+@pytest.mark.parametrize("kind", ["directory", "permission denied"])
+def test_unreadable_scenario_is_one_line_exit_2_from_the_real_commands(tmp_path, kind):
+    if kind == "directory":
+        path, reason = tmp_path / "s.toml", "Is a directory"
+        path.mkdir()
+    else:
+        path, reason = _unreadable_file(tmp_path), "Permission denied"
+    for argv, prefix in (
+        ([sys.executable, "-m", "tools.cli", "run", str(path), "--out", str(tmp_path / "run")], "error: "),
+        ([sys.executable, "-m", "world", "--scenario", str(path), "--out", str(tmp_path / "w")], ""),
+    ):
+        proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (argv, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"{prefix}{path}: cannot read: "), lines
+        assert reason in lines[0]
+    assert not (tmp_path / "run").exists() and not (tmp_path / "w").exists()
+    assert project_processes() == []

@@ -182,3 +182,15 @@ def test_random_initial_poses_come_from_the_seed():
     assert not np.array_equal(other, s.resolved_initial_poses())
     p = s.resolved_initial_poses()
     assert np.all(np.abs(p[:, :2]) <= 0.3) and np.all(np.abs(p[:, 2]) <= np.pi)
+
+
+def test_liveness_policy_defaults_reads_and_round_trips():
+    from world.scenario import LivenessPolicy, _replace
+
+    paper = load_scenario("paper-flocking")
+    assert paper.liveness == LivenessPolicy("abort", 0.4)
+    assert "[liveness]" not in scenario_to_toml(paper)
+    strict = _replace(paper, liveness=LivenessPolicy("continue", 0.25))
+    text = scenario_to_toml(strict)
+    assert '[liveness]\non_agent_loss = "continue"\nfrozen_after_s = 0.25\n' in text
+    assert parse_scenario(text, "x.toml").liveness == LivenessPolicy("continue", 0.25)

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from agent.transport import MemoryBus, MemoryTransport, key_matches, zenoh_config
 
 
@@ -74,3 +76,39 @@ def test_port_in_use_is_one_line_from_the_world(tmp_path):
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert lines == [f"world: zenoh: Can not create a new TCP listener bound to tcp/127.0.0.1:{port}: 127.0.0.1:{port}: Address already in use (os error 98)"]
+
+
+@pytest.mark.parametrize("command", ["agent --config", "agent --id", "world", "pose feed"])
+def test_an_unreachable_router_is_one_line_exit_2(tmp_path, command):
+    """A client whose endpoint has nothing listening: one line, exit 2, nothing left."""
+    import socket
+    import subprocess
+    import sys
+
+    from tests.conftest import project_processes
+    from world.scenario import load_scenario
+
+    with socket.socket() as s:  # a port that was free a moment ago, and nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    client = ["--mode", "client", "--connect", endpoint]
+    if command == "agent --config":
+        cfg = tmp_path / "agent.json"
+        load_scenario("paper-flocking").agent_config(1, "runreach").save(cfg)
+        argv, name = ["-m", "agent", "--config", str(cfg), *client, "--wait", "1"], "agent 1"
+    elif command == "agent --id":
+        argv, name = ["-m", "agent", "--id", "2", *client, "--wait", "1"], "agent 2"
+    elif command == "world":
+        argv, name = ["-m", "world", "--scenario", "paper-flocking", "--out", str(tmp_path / "w"), *client,
+                      "--wait", "1"], "world"
+    else:
+        argv, name = ["-m", "world.tracker", "--scenario", "paper-flocking", "--run-id", "runreach", *client,
+                      "--wait", "1"], "pose feed"
+    proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"{name}: cannot reach {endpoint} within 1 s (is the router or world running there?)"
+    ]
+    assert not (tmp_path / "w").exists()
+    assert project_processes() == []

@@ -15,6 +15,7 @@ runs it.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import threading
 import time
@@ -162,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("POS_M", "HEADING_RAD"))
     add_zenoh_arguments(parser, ("peer", "client"), connect=[])
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
+    parser.add_argument("--wait", type=float, default=CLIENT_CONNECT_S, help="client: seconds to try --connect")
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
@@ -173,13 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.seed is not None:
         scenario = scenario.with_seed(args.seed)
     conf = zenoh_config_from_args(args)
+    conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": int(args.wait * 1000)}))
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:
             run_pose_feed(scenario, transport, args.run_id, key=args.key, rate_hz=args.rate, noise_std=tuple(args.noise))
     except SystemExit:
         return 0
     except zenoh.ZError as exc:
-        unreachable = unreachable_line(exc, "pose feed", args.connect, CLIENT_CONNECT_S)
+        unreachable = unreachable_line(exc, "pose feed", args.connect, args.wait)
         print(unreachable or f"pose feed: zenoh: {zenoh_error_line(exc)}", file=sys.stderr)
         return 2 if unreachable else 1
     return 0
