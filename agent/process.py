@@ -125,6 +125,7 @@ def run_agent(
 
 def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, faults,
               retry_s, ready_timeout_s, silence_timeout_s, repeat_s) -> AgentReport:
+    """Readiness and the lockstep loop of :func:`run_agent`, its heartbeat running."""
     me = cfg.agent_id
     neighbours = cfg.neighbours
 

@@ -392,7 +392,7 @@ class Codec:
         if kind is Kind.AGENT_LOST:
             agent, why = body
             if type(agent) is not int or agent < 1 or not isinstance(why, str):
-                raise WireError("agent lost body")
+                raise WireError("agent_lost body")
             return agent, why
         if kind is Kind.FAULT_REQUEST:
             request_id, action, plan_toml, from_tick = body

@@ -75,3 +75,16 @@ def test_truncated_messages_are_rejected(codec):
     for cut in range(len(good)):
         with pytest.raises(WireError):
             codec.decode(good[:cut])
+
+
+def test_heartbeat_and_agent_lost_round_trip_and_bad_bodies_are_rejected():
+    import msgpack
+
+    codec = Codec("r1", 1)
+    assert codec.decode(codec.heartbeat(4)) == (Kind.HEARTBEAT, 4, -1, None)
+    assert codec.decode(codec.agent_lost(3, 111, "frozen")) == (Kind.AGENT_LOST, 0, 111, (3, "frozen"))
+    for body in ([0, "why"], ["3", "why"], [3, 7], [3]):
+        with pytest.raises(WireError, match="agent_lost body"):
+            codec.decode(msgpack.packb([1, "r1", int(Kind.AGENT_LOST), 0, 5, body]))
+    keys = Keys("r1")
+    assert (keys.agent_beat(2), keys.world_beat()) == ("zflock/r1/beat/agent/2", "zflock/r1/beat/world")
