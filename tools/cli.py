@@ -155,6 +155,9 @@ def run(
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
+    if (s.clock == "realtime" or tracker) and s.faults is not None and s.faults.staleness == "max_age":
+        typer.echo('warning: faults.staleness: "max_age" is not applied under the realtime clock '
+                   "(its agents use the newest estimate of each neighbour, however old)", err=True)
     folder = _out(out, s)
     if hosts is not None:
         if tracker:
@@ -288,17 +291,21 @@ def proxy(
     queue: Annotated[int, typer.Option("--queue", min=0, help="waiting room of the rate limiter, packets")] = 100,
     drop: Annotated[str, typer.Option("--drop", help="full queue drops the newest or the oldest packet")] = "newest",
     reorder: Annotated[bool, typer.Option("--reorder/--fifo", help="UDP: let delays reorder packets")] = False,
+    bandwidth: Annotated[Optional[str], typer.Option("--bandwidth", help="TCP: link speed, e.g. 8mbit or 1MB")] = None,
+    buffer: Annotated[int, typer.Option("--buffer", min=1, help="TCP: bytes waiting before the proxy stops reading")] = 65536,
     direction: Annotated[str, typer.Option("--direction", help="impair both, up (to --to) or down")] = "both",
     rto: Annotated[str, typer.Option("--rto", help="TCP: delay a lost segment costs")] = "200ms",
     seed: Annotated[int, typer.Option("--seed", help="seed of every decision")] = 0,
     stats_every: Annotated[str, typer.Option("--stats-every", help="print statistics this often")] = "5s",
     stats_json: Annotated[Optional[Path], typer.Option("--stats-json", help="also write them to this file")] = None,
 ) -> None:
-    """Forward a UDP or TCP endpoint to another through delay, loss, duplication and a rate limit."""
+    """Forward a UDP or TCP endpoint to another through delay, loss, duplication and a rate limit
+    (UDP), or delay, retransmission and a bandwidth (TCP)."""
     import json
 
     from agent.faults import FaultPlan
-    from tools.proxy import LinkProxy, ProxyError, parse_endpoint, parse_fraction, parse_seconds, proxy_plan, run_proxy
+    from tools.proxy import (LinkProxy, ProxyError, parse_bandwidth, parse_endpoint, parse_fraction, parse_seconds,
+                             proxy_plan, run_proxy)
 
     try:
         if direction not in ("both", "up", "down") or drop not in ("newest", "oldest"):
@@ -315,7 +322,8 @@ def proxy(
                           parse_fraction(duplicate), rate, queue, drop, reorder)
         a, b = parse_endpoint(listen), parse_endpoint(to)
         up, down = (plan if direction in ("both", "up") else FaultPlan()), (plan if direction in ("both", "down") else FaultPlan())
-        link = LinkProxy(a, b, up, seed, down_plan=down, rto_s=parse_seconds(rto))
+        link = LinkProxy(a, b, up, seed, down_plan=down, rto_s=parse_seconds(rto),
+                         bandwidth=None if bandwidth is None else parse_bandwidth(bandwidth), buffer_bytes=buffer)
         every = parse_seconds(stats_every)
     except ProxyError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -339,11 +347,11 @@ def proxy(
         raise typer.Exit(1)
 
 
-fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (lockstep: from a stated tick).")
+fault_app = typer.Typer(no_args_is_help=True, help="Change the fault plan of a running run (from a stated tick; realtime: at once by default).")
 app.add_typer(fault_app, name="fault")
 RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
-TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one)")]
-AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time, s")]
+TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one; realtime: now)")]
+AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time (realtime: run time), s")]
 
 
 def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None) -> dict:
@@ -369,14 +377,31 @@ def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fau
               tick: TickOpt = None, at: AtOpt = None) -> None:
     """Replace the run's fault plan from a tick on."""
     reply = _fault_request(run_dir, "set", plan, tick, at)
-    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}")
+    console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
 
 
 @fault_app.command("clear")
 def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> None:
     """No faults from a tick on."""
     reply = _fault_request(run_dir, "clear", None, tick, at)
-    console.print(f"no faults from tick {reply['applied_from_tick']}")
+    console.print(f"no faults from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
+    _unacknowledged_exit(reply)
+
+
+def _realtime_change(reply: dict) -> str:
+    """When a realtime run's world applied a change and which agents acknowledged it."""
+    if "applied_s" not in reply:
+        return ""
+    return f" (t = {reply['applied_s']:.3f} s; acknowledged by agents {reply['acknowledged_by']})"
+
+
+def _unacknowledged_exit(reply: dict) -> None:
+    """Exit 1 when agents of a realtime run did not acknowledge the change (they may not
+    have it: the world applied it all the same)."""
+    if reply.get("not_acknowledged"):
+        typer.echo(f"error: agents {reply['not_acknowledged']} did not acknowledge the change", err=True)
+        raise typer.Exit(1)
 
 
 @fault_app.command("show")
