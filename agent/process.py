@@ -129,7 +129,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
     me = cfg.agent_id
     neighbours = cfg.neighbours
 
-    faults = faults or Faults(None, cfg.dt, 0)
+    faults = faults or Faults(None, cfg.dt, None)
     # estimates[j][tick] -> Estimate; only ticks from the one last used on are kept
     estimates: dict[int, dict] = {j: {} for j in neighbours}
     oldest_useful = {j: 0 for j in neighbours}
