@@ -15,7 +15,10 @@ The receiver guards against its own stalls: if it could not look for longer than
 own, and every peer's clock restarts. With ``corroborate`` (a receiver of many peers) a
 peer is frozen only while another peer was heard within ``frozen_after_s / 2``: when all
 go silent at once, the stall is more likely on the receiving side (its network thread
-starved on a loaded machine) than in every peer together.
+starved on a loaded machine) than in every peer together. A ``vouch(peer)`` that knows
+the peer is running (its process is on this host and not stopped, see
+:func:`running_here`) holds a freeze off until ``SLOW_FACTOR`` times the deadline: a
+heartbeat held up in a loaded network stack is then not a freeze, a SIGSTOP still is.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from typing import Callable
 
 HEARTBEAT_S = 0.01
 GONE_AFTER_S = 0.03  # token dropped and three heartbeats missed
+SLOW_FACTOR = 10.0  # a peer known to be running is frozen only after this many deadlines
 
 
 class Heartbeat:
@@ -87,10 +91,17 @@ class Liveness:
     ``beat`` may be called from any thread (one assignment per call). Peers are judged
     only once they have beaten or shown a token."""
 
-    def __init__(self, frozen_after_s: float, gone_after_s: float = GONE_AFTER_S, corroborate: bool = False):
+    def __init__(
+        self,
+        frozen_after_s: float,
+        gone_after_s: float = GONE_AFTER_S,
+        corroborate: bool = False,
+        vouch: Callable[[int], bool] | None = None,
+    ):
         self.frozen_after_s = frozen_after_s
         self.gone_after_s = gone_after_s
         self.corroborate = corroborate
+        self.vouch = vouch
         self._beats: dict[int, float] = {}
         self._dropped: dict[int, float] = {}
         self._looked = None
@@ -122,7 +133,10 @@ class Liveness:
                 return Verdict(peer, "gone", now, last, dropped)
         beats = list(self._beats.items())
         for peer, last in beats:
-            if now - last >= self.frozen_after_s and self._others_heard(peer, beats, now):
+            silent = now - last
+            if silent >= self.frozen_after_s and self._others_heard(peer, beats, now):
+                if silent < SLOW_FACTOR * self.frozen_after_s and self.vouch is not None and self.vouch(peer):
+                    continue
                 return Verdict(peer, "frozen", now, last, self._dropped.get(peer))
         return None
 
@@ -137,6 +151,19 @@ class Liveness:
         if not due:
             return timeout
         return max(0.0, min(timeout, min(due) - now + 1e-4))
+
+
+def running_here(pid: int | None) -> bool:
+    """Whether ``pid`` is a process on this host that is not stopped (SIGSTOP), a zombie or
+    dead; False where there is no procfs, or for None."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            state = stat.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("T", "t", "Z", "X")
 
 
 def wall_of(monotonic_s: float) -> float:

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.liveness import Heartbeat, Liveness
+from agent.liveness import SLOW_FACTOR, Heartbeat, Liveness, running_here
 from tests.conftest import project_processes, shortened
 from tests.test_launcher import EXACT
 from tools.launcher import launch_run
@@ -88,6 +88,38 @@ def test_peers_are_judged_only_once_heard():
     assert live.verdict(200.031).how == "gone"
 
 
+def test_a_peer_vouched_for_as_running_is_frozen_only_much_later():
+    running = {2: True}
+    live = Liveness(frozen_after_s=0.3, corroborate=True, vouch=lambda peer: running[peer])
+    live.beat(2, 0.0)
+    t = 0.0
+    while t < 0.3 * SLOW_FACTOR - 0.1:
+        t += 0.1
+        live.beat(4, t)
+        assert live.verdict(t) is None, t
+    running[2] = False  # e.g. now stopped
+    assert live.verdict(t).peer == 2
+
+
+def test_running_here_tells_a_stopped_process_from_a_running_one():
+    import subprocess
+    import sys
+
+    assert running_here(os.getpid()) and not running_here(None)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert running_here(child.pid)
+        os.kill(child.pid, signal.SIGSTOP)
+        deadline = time.monotonic() + 10
+        while running_here(child.pid):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+    finally:
+        child.kill()
+        child.wait()
+    assert not running_here(child.pid)
+
+
 def test_the_heartbeat_thread_beats_until_stopped():
     beats = []
     with Heartbeat(lambda: beats.append(time.monotonic()), period_s=0.005):
@@ -106,7 +138,7 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
     import agent.process as agent_process
     from agent.transport import MemoryBus, MemoryTransport
     from tools.lattice import lattice_scenario
-    from world.process import run_world
+    import world.process as world_process
     from world.scenario import _replace
 
     scenario, _ = lattice_scenario(5, ticks=40)
@@ -123,6 +155,8 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
         return real_step(cfg, state, sensing, *args, **kwargs)
 
     monkeypatch.setattr(agent_process, "agent_step", slow_step)
+    # every agent is this very process: judge by heartbeats alone
+    monkeypatch.setattr(world_process, "running_here", lambda pid: False)
     bus, run_id, errors = MemoryBus(), "rbusy", []
 
     def agent(i: int) -> None:
@@ -139,7 +173,7 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
         t.start()
     world = MemoryTransport(bus)
     try:
-        metrics = run_world(scenario, world, run_id, None, departure_timeout_s=10.0)
+        metrics = world_process.run_world(scenario, world, run_id, None, departure_timeout_s=10.0)
     finally:
         world.close()
         for t in threads:

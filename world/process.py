@@ -26,7 +26,7 @@ import numpy as np
 from agent.faults import Faults, fault_ledger, run_links
 from agent.inbox import CommandInbox, applied_commands, still_command
 from agent.lifecycle import cpu_since, cpu_times
-from agent.liveness import Heartbeat, Liveness, Verdict, wall_of
+from agent.liveness import Heartbeat, Liveness, Verdict, running_here, wall_of
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -88,7 +88,10 @@ def run_world(
         transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
     transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
     transport.subscribe(keys.fault_requests(), lambda key, payload: inbox.put((CONTROL, payload)))
-    liveness = Liveness(scenario.liveness.frozen_after_s, corroborate=True)
+    ready: dict[int, int] = {}  # agent -> its pid (READY)
+    # an agent process on this host that is not stopped is slow, not frozen
+    liveness = Liveness(scenario.liveness.frozen_after_s, corroborate=True,
+                        vouch=lambda agent: running_here(ready.get(agent)))
     lost: dict[int, int] = {}  # agent -> the first tick it is absent from (policy "continue")
 
     def on_beat(key: str, payload: bytes) -> None:
@@ -111,7 +114,6 @@ def run_world(
     transport.declare_token(keys.alive_world())
 
     alive: set[int] = set()
-    ready: dict[int, int] = {}
     losses: list[dict] = []  # what metrics.json records of each loss
 
     def check_liveness() -> None:
