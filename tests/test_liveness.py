@@ -312,7 +312,7 @@ def test_when_the_world_is_killed_the_agents_halt_at_once_and_leave_by_themselve
         run.thread.join(120)
     assert not result.ok
     m = json.loads((run.out / "metrics.json").read_text())
-    assert m["status"] == "failed" and m["failure"].startswith(f"world (pid {world}) exited with code -9")
+    assert m["status"] == "failed" and m["failure"].startswith(f"world (pid {world}) was killed by SIGKILL")
     exits = sorted(m["agent_exits"], key=lambda e: e["role"])
     # Every agent left by itself (exit 1, its own last line) before the launcher would end it.
     assert [(e["role"], e["exit_code"], e["after_world_loss"]) for e in exits] == [

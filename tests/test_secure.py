@@ -41,10 +41,12 @@ def test_acl_lets_an_agent_publish_only_its_own_keys():
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     assert rules["agent-2-publish"]["flows"] == ["ingress"]
-    assert rules["agent-2-publish"]["key_exprs"] == ["zflock/*/est/2", "zflock/*/cmd/2", "zflock/*/alive/agent/2"]
+    assert rules["agent-2-publish"]["key_exprs"] == [
+        "zflock/*/est/2", "zflock/*/cmd/2", "zflock/*/alive/agent/2", "zflock/*/beat/agent/2"]
     assert "put" not in rules["agent-2-read"]["messages"]
     assert rules["agent-2-read"]["key_exprs"] == [
-        "zflock/*/sense/2", "zflock/*/est/*", "zflock/*/alive/**", "zflock/*/config/2", "zflock/*/fault/change"]
+        "zflock/*/sense/2", "zflock/*/est/*", "zflock/*/alive/**", "zflock/*/config/2", "zflock/*/fault/change",
+        "zflock/*/beat/world"]
     assert {p["id"]: p["subjects"] for p in acl["policies"]}["agent-2"] == ["agent-2"]
 
 

@@ -33,6 +33,8 @@ from world.scenario import Scenario
 POLL_S = 0.05
 EXIT_GRACE_S = 10.0
 TERM_GRACE_S = 3.0
+LOSS_REPORT_S = 3.0  # on_agent_loss = "continue": how long an agent's exit may wait for the world's word
+NOTICE_S = 5.0  # after the world failed: how long its agents have to notice and end by themselves
 
 
 @dataclass
@@ -177,7 +179,8 @@ def launch_run(
         with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
-            failure = _supervise(children, world, statuses, codec, on_status, servers, exits if realtime else None)
+            failure = _supervise(children, world, statuses, codec, on_status, servers, exits if realtime else None,
+                                 tolerate_agent_loss=scenario.liveness.on_agent_loss == "continue")
             if realtime and world.popen.poll() not in (None, 0):
                 _let_agents_leave(children, servers, exits)
     except KeyboardInterrupt:
@@ -188,42 +191,64 @@ def launch_run(
     return _finish(out, scenario, children, failure, wall, exits)
 
 
-def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), exits=None) -> str:
+def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), exits=None,
+               tolerate_agent_loss=False) -> str:
     """Wait for the world to finish and the agents to exit; '' or what went wrong.
 
-    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except
-    with ``exits`` (a list; realtime runs): once the run goes (the world's first STATUS),
+    Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except:
+    with ``exits`` (a list; realtime runs), once the run goes (the world's first STATUS),
     robots keep going without a lost agent (the world holds its robot still), so its exit
-    is appended to ``exits`` instead. ``servers`` (a router, a pose feed) serve the run
-    until they are ended: any exit of theirs before the run's end is a failure, and the run
-    is over without them."""
+    is appended to ``exits`` instead; with ``tolerate_agent_loss`` (lockstep, on_agent_loss
+    = "continue"), the exit of an agent the world reports lost (in a STATUS within
+    ``LOSS_REPORT_S``, or in its metrics), which is then ended. ``servers`` (a router, a
+    pose feed) serve the run until they are ended: any exit of theirs before the run's end
+    is a failure, and the run is over without them. When the world of a lockstep run
+    fails, its agents get ``NOTICE_S`` to notice and end by themselves (their logs then say
+    what they saw)."""
     world_done_at = None
     going = False
+    lost: set[str] = set()  # roles the world reported lost
+    exited_at: dict[str, float] = {}
     while True:
         try:
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
-            going = going or kind is Kind.STATUS
-            if kind is Kind.STATUS and on_status is not None:
-                on_status(body | {"processes": process_health(children)})
+            if kind is Kind.STATUS:
+                going = True
+                newly = {f"agent {i}" for i in body.get("lost_agents", ())} - lost
+                lost.update(newly)
+                for child in children:
+                    # out of the run; a stopped one would block its peers' publishers once
+                    # their socket buffers to it fill up (until the Zenoh lease ends)
+                    if child.role in newly and child.popen.poll() is None:
+                        _signal_group(child.popen, signal.SIGKILL)
+                if on_status is not None and "t" in body:
+                    on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
             pass
+        if world_done_at is None and world.popen.poll() == 0:
+            world_done_at = time.monotonic()
+            lost.update(_reported_lost(world))
         for child in children:
             rc = child.popen.poll()
-            survivable = exits is not None and going and child is not world and child not in servers
-            if rc is not None and rc != 0 and survivable:
+            if rc is None or (rc == 0 and child not in servers) or child.role in lost:
+                continue
+            if exits is not None and going and child is not world and child not in servers:
                 if all(e["pid"] != child.popen.pid for e in exits):
                     exits.append(_exit_record(child))
                 continue
-            if rc is not None and (rc != 0 or child in servers):
-                detail = child.last_error_line()
-                return f"{child.role} (pid {child.popen.pid}) exited with code {rc}" + (f": {detail}" if detail else "")
-        if world.popen.poll() == 0:
-            world_done_at = world_done_at or time.monotonic()
-            if all(c.popen.poll() is not None for c in children if c not in servers):
+            if tolerate_agent_loss and child.role.startswith("agent ") and world.popen.poll() is None:
+                if time.monotonic() - exited_at.setdefault(child.role, time.monotonic()) < LOSS_REPORT_S:
+                    continue  # the world decides whether this is a loss it goes on without
+            if child is world and exits is None:
+                _let_agents_notice(children, servers)
+            detail = child.last_error_line()
+            return f"{child.role} (pid {child.popen.pid}) {_exit_text(rc)}" + (f": {detail}" if detail else "")
+        if world_done_at is not None:
+            if all(c.popen.poll() is not None or c.role in lost for c in children if c not in servers):
                 return ""
             if time.monotonic() - world_done_at > EXIT_GRACE_S:
-                late = [c.role for c in children if c.popen.poll() is None and c not in servers]
+                late = [c.role for c in children if c.popen.poll() is None and c not in servers and c.role not in lost]
                 return f"run ended but {', '.join(late)} did not exit within {EXIT_GRACE_S:g} s"
 
 
@@ -254,6 +279,42 @@ def _let_agents_leave(children: list[Child], servers, exits: list[dict]) -> None
             exits.append(_exit_record(c) | {"after_world_loss": True})
 
 
+def _exit_text(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with code {rc}"
+
+
+def _reported_lost(world: Child) -> set[str]:
+    """The agents the world's metrics.json (next to its log folder) records as lost."""
+    try:
+        metrics = json.loads((world.log.parent.parent / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return set()
+    return {f"agent {loss['agent']}" for loss in metrics.get("lost_agents", ())}
+
+
+def _let_agents_notice(children: list[Child], servers) -> None:
+    """Wait up to NOTICE_S for the running agents (not stopped ones) to end by themselves."""
+    deadline = time.monotonic() + NOTICE_S
+    while time.monotonic() < deadline:
+        running = [c for c in children if c not in servers and c.popen.poll() is None and not _stopped(c.popen.pid)]
+        if not running:
+            return
+        time.sleep(POLL_S)
+
+
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (SIGSTOP); False where there is no procfs."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (OSError, IndexError):
+        return False
+
+
 def process_health(children: list[Child]) -> dict[str, str]:
     """Role -> ``running`` or ``exited N`` for every child of the run."""
     return {c.role: "running" if c.popen.poll() is None else f"exited {c.popen.returncode}" for c in children}
@@ -264,6 +325,7 @@ def _end_all(children: list[Child]) -> None:
     live = [c for c in children if c.popen.poll() is None]
     for c in live:
         _signal_group(c.popen, signal.SIGTERM)
+        _signal_group(c.popen, signal.SIGCONT)  # a stopped child handles SIGTERM only once continued
     deadline = time.monotonic() + TERM_GRACE_S
     for c in live:
         try:
@@ -296,7 +358,9 @@ def _finish(
     metrics["rejected_messages"] = rejected | {"total": total}
     cpu["launcher"] = time.process_time()
     metrics["processes"] = [{"role": "launcher", "pid": os.getpid(), "exit_code": 1 if failure else 0}] + [
-        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode} for c in children
+        {"role": c.role, "pid": c.popen.pid, "exit_code": c.popen.returncode}
+        | ({"last_error": c.last_error_line()} if c.popen.returncode else {})
+        for c in children
     ]
     for p in metrics["processes"]:
         if p["role"] in cpu:

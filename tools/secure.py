@@ -61,11 +61,12 @@ def acl_config(n: int) -> dict:
         me = agent_name(i)
         rules.append({"id": f"{me}-publish", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
-                      "key_exprs": [any_run.estimate(i), any_run.command(i), any_run.alive_agent(i)]})
+                      "key_exprs": [any_run.estimate(i), any_run.command(i), any_run.alive_agent(i),
+                                    any_run.agent_beat(i)]})
         rules.append({"id": f"{me}-read", "permission": "allow", "flows": ["ingress"],
                       "messages": ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
                       "key_exprs": [any_run.sense(i), any_run.estimate("*"), any_run.alive_everyone(),
-                                    any_run.config(i), any_run.fault_changes()]})
+                                    any_run.config(i), any_run.fault_changes(), any_run.world_beat()]})
         subjects.append({"id": me, "cert_common_names": [me]})
         policies.append({"id": me, "rules": [f"{me}-publish", f"{me}-read"], "subjects": [me]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
