@@ -205,15 +205,26 @@ def reference(
     seed: SeedOpt = None,
     faults: FaultsOpt = None,
     report: ReportOpt = False,
+    vectorised: Annotated[
+        bool, typer.Option("--vectorised", help="all agents at once as array operations (exact sensing, no faults; no log.msgpack)")
+    ] = False,
 ) -> None:
     """Run a scenario in this one process with the same agent and world functions, no Zenoh."""
     from tools.reference import run_reference
+    from tools.vectorised import VectorisedError, check_vectorisable, run_vectorised
 
     s = _load(scenario, seed, faults)
+    if vectorised:
+        try:
+            check_vectorisable(s)
+        except VectorisedError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
     folder = _out(out, s, "-reference")
     with _progress() as progress:
-        task = progress.add_task(f"{s.name} (reference)", total=s.ticks, info="")
-        metrics, _ = run_reference(s, folder, progress=lambda tick, total: progress.update(task, completed=tick))
+        task = progress.add_task(f"{s.name} (reference{', vectorised' if vectorised else ''})", total=s.ticks, info="")
+        run = run_vectorised if vectorised else run_reference
+        metrics, _ = run(s, folder, progress=lambda tick, total: progress.update(task, completed=tick))
     console.print(summary(metrics, folder))
     if "faults" in metrics:
         _fault_summary(metrics["faults"])

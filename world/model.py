@@ -94,7 +94,10 @@ class WorldModel:
 
     def estimates_in_world(self, commands: list[Command]) -> np.ndarray:
         """Agents' observer states (N, K, 2) of this tick, turned into the world frame."""
-        est = np.stack([c.estimates for c in commands])
+        return self.estimates_to_world(np.stack([c.estimates for c in commands]))
+
+    def estimates_to_world(self, est: np.ndarray) -> np.ndarray:
+        """Observer states (N, K, 2) in the agents' working frames -> world frame."""
         if self.scenario.compass:
             return est
         c, s = np.cos(self.poses[:, 2])[:, None], np.sin(self.poses[:, 2])[:, None]

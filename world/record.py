@@ -85,12 +85,7 @@ class Recorder:
     def record(self, tick: int, commands: list[Command], inputs: np.ndarray) -> None:
         """Record tick ``tick``: call before the world advances."""
         w = self.world
-        self.t[tick] = w.time(tick)
-        self.poses[tick] = w.poses
-        self.inputs[tick] = inputs
-        self.heading_errors[tick] = [c.theta_tilde for c in commands]
-        self.estimates[tick] = w.estimates_in_world(commands)
-        self.references[tick] = w.reference(tick)
+        self.record_arrays(tick, inputs, [c.theta_tilde for c in commands], w.estimates_in_world(commands))
         entry = {
             "tick": tick,
             "t": self.t[tick],
@@ -98,15 +93,27 @@ class Recorder:
             "commands": [[c.sender, c.v, c.w, c.theta_tilde, *c.u.tolist(), *c.estimates.ravel().tolist()] for c in commands],
         }
         if self.target is not None:
-            self.target[tick] = w.target.position
             entry["target"] = w.target.position.tolist()
-        self.count = tick + 1
         if self._log is not None:
             self._log.write(self._packer.pack(entry))
             now = time.monotonic()
             if now - self._last_flush >= self._flush_every:
                 self._log.flush()
                 self._last_flush = now
+
+    def record_arrays(self, tick: int, inputs: np.ndarray, heading_errors, estimates_world: np.ndarray) -> None:
+        """The array part of :meth:`record` (no raw log): inputs (N, 2), heading errors
+        (N,) rad, observer states (N, K, 2) in the world frame; call before the world advances."""
+        w = self.world
+        self.t[tick] = w.time(tick)
+        self.poses[tick] = w.poses
+        self.inputs[tick] = inputs
+        self.heading_errors[tick] = heading_errors
+        self.estimates[tick] = estimates_world
+        self.references[tick] = w.reference(tick)
+        if self.target is not None:
+            self.target[tick] = w.target.position
+        self.count = tick + 1
 
     def close(self) -> None:
         if self._log is not None:

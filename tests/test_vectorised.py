@@ -1,0 +1,85 @@
+"""The vectorised reference against the per-agent reference: same scenario, same series to
+rounding, over a few hundred ticks."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.faults import load_fault_plan
+from tests.conftest import shortened
+from tools.lattice import lattice_scenario
+from tools.reference import run_reference
+from tools.vectorised import VectorisedError, run_vectorised
+from world.scenario import load_scenario
+from world.sensing import NoiseModel
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+KEYS = ("poses", "inputs", "heading_errors", "estimates", "distance_errors")
+
+
+def assert_same_run(scenario):
+    ref_metrics, ref = run_reference(scenario, None)
+    vec_metrics, vec = run_vectorised(scenario)
+    a, b = ref.series(), vec.series()
+    assert b["t"].size == scenario.ticks
+    for key in KEYS:
+        np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-9, err_msg=key)
+    assert vec_metrics["settle_time_s"] == ref_metrics["settle_time_s"]
+    return a
+
+
+def test_paper_flocking_matches_the_per_agent_reference(paper):
+    series = assert_same_run(shortened(paper, 3.0))
+    # the run did something: the sign observer moved and agents turned
+    assert np.abs(series["estimates"][-1]).max() > 0.01
+    assert np.abs(series["inputs"][:, :, 1]).max() > 1.0
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"theta_d_rate": "backward", "v_max": 0.2, "w_max": 3.0},
+        {"compass": False, "observer": "boundary", "observer_epsilon": 1e-2},
+    ],
+    ids=["backward-limits", "body-frame-boundary"],
+)
+def test_paper_flocking_variants_match(paper, changes):
+    assert_same_run(shortened(paper, 2.0, **changes))
+
+
+@pytest.mark.parametrize("leader_estimates", ["measured", "observer"])
+def test_paper_target_matches(leader_estimates):
+    assert_same_run(shortened(load_scenario("paper-target"), 3.0, leader_estimates=leader_estimates))
+
+
+def test_lattice_matches():
+    scenario, _ = lattice_scenario(30, ticks=300)
+    assert_same_run(scenario)
+
+
+def test_noise_and_faults_are_refused(paper):
+    with pytest.raises(VectorisedError, match="noise: the vectorised reference models exact sensing only"):
+        run_vectorised(shortened(paper, 0.1, noise=NoiseModel(range_std=0.01)))
+    plan = load_fault_plan(DOCS / "faults" / "lossy-links.toml", paper.n)
+    with pytest.raises(VectorisedError, match="faults: the vectorised reference runs without a fault plan"):
+        run_vectorised(shortened(paper, 0.1).with_faults(plan))
+
+
+def test_cli_vectorised_writes_the_run_folder_and_refuses_faults(tmp_path):
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    scenario = tmp_path / "short.toml"
+    _, text = lattice_scenario(5, ticks=50)
+    scenario.write_text(text)
+    done = CliRunner().invoke(app, ["reference", str(scenario), "--vectorised", "-o", str(tmp_path / "run")])
+    assert done.exit_code == 0, done.output
+    series = np.load(tmp_path / "run" / "series.npz")
+    assert series["poses"].shape == (50, 5, 3)
+    refused = CliRunner().invoke(
+        app, ["reference", str(scenario), "--vectorised", "--faults", str(DOCS / "faults" / "lossy-links.toml")]
+    )
+    assert refused.exit_code == 2
+    assert "faults: the vectorised reference runs without a fault plan" in refused.output
