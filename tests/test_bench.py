@@ -98,7 +98,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
         app, ["bench", "--quick", "--ticks", "30", "--json", str(out), "--keep", str(runs), "--profile", "5"]
     )
     assert result.exit_code == 0, result.output
-    assert "real/" in result.output and "n/a (no realtime clock)" in result.output
+    assert "real/" in result.output and "vectorised" in result.output and "largest N under 1% missed" in result.output
     assert project_processes() == []
 
     data = json.loads(out.read_text())
@@ -108,11 +108,23 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     assert _positive(machine["cpu_count"]) and machine["cpu_model"] and machine["python"]
     assert data["settings"]["repeat"] == 1 and data["settings"]["quick"] is True
     assert data["settings"]["ns"] == [5]
-    assert data["realtime"]["largest_n_at_20hz_under_1pct_missed"] == "n/a (no realtime clock)"
+    realtime = data["realtime"]
+    assert realtime["control_hz"] == 20.0 and realtime["ns"] == [5]
+    (rt,) = realtime["runs"]
+    assert rt["n"] == 5 and rt["control_hz"] == 20.0
+    # 1 s at 20 Hz: about 20 control slots per agent, each a step or a missed deadline
+    assert 5 * 15 <= rt["agent_steps"] + rt["missed_deadlines"] <= 5 * 30
+    assert rt["missed_share"] == pytest.approx(rt["missed_deadlines"] / (rt["agent_steps"] + rt["missed_deadlines"]))
+    assert realtime["largest_n_at_20hz_under_1pct_missed"] == (5 if rt["passed"] else None)
+    assert _positive(rt["agent_step_cpu_us"]) and rt["world_steps"] >= 90
+    large = data["large_reference"]
+    assert large["n"] == 100 and large["edges"] == 197
+    assert _positive(large["vectorised"]["ticks_per_s"]) and _positive(large["per_agent"]["ticks_per_s"])
+    assert large["vectorised"]["ticks"] == 30 and large["per_agent"]["ticks"] == 20
     assert isinstance(data["failed_runs"], list)
     (r,) = data["results"]
     assert r["n"] == 5 and r["edges"] == 7 and r["ticks"] == 30
-    for kind in ("ceiling", "real", "reference"):
+    for kind in ("ceiling", "real", "reference", "vectorised"):
         assert _positive(r[kind]["ticks_per_s"]), kind
         assert len(r[kind]["runs"]) == 1
     for kind in ("ceiling", "real"):
@@ -127,7 +139,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     step = r["control_step_cpu_us"]
     assert _positive(step["median_us"]) and step["p99_us"] >= step["median_us"]
     assert step["samples"] == 5 * 30
-    assert r["realtime_20hz"] == "n/a (no realtime clock)"
+    assert r["realtime_20hz"] == f"{rt['missed_share']:.1%} missed"
     # the ceiling sends what a real run sends: same sizes per message kind
     sizes = r["message_bytes"]
     for kind in ("sense", "estimate", "command"):
@@ -170,8 +182,11 @@ def test_medians_paired_ratios_and_failed_runs_are_reported(monkeypatch):
     monkeypatch.setattr(bench, "ceiling_once", lambda s, src, folder: _fake_run(next(rates["ceiling"])))
     monkeypatch.setattr(bench, "real_once", real)
     monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
+    monkeypatch.setattr(bench, "vectorised_once", lambda s: {"ticks_per_s": 5000.0, "wall_s": 0.02})
     lines = []
-    result = bench.run_bench((5,), repeat=3, ticks=5, log=lines.append)
+    result = bench.run_bench((5,), repeat=3, ticks=5, realtime_ns=(), large_n=None, log=lines.append)
+    assert result["realtime"]["largest_n_at_20hz_under_1pct_missed"] == "not measured"
+    assert r_vectorised(result) == 5000.0
     (r,) = result["results"]
     assert r["ceiling"]["ticks_per_s"] == 200.0 and r["real"]["ticks_per_s"] == 60.0
     assert r["real_over_ceiling_per_repeat"] == [0.5, 0.3, 0.8]
@@ -187,7 +202,20 @@ def test_medians_paired_ratios_and_failed_runs_are_reported(monkeypatch):
     monkeypatch.setattr(bench, "ceiling_once", lambda s, src, folder: _fake_run(100.0))
     monkeypatch.setattr(bench, "real_once", down)
     with pytest.raises(bench.BenchError, match="all 2 attempts failed"):
-        bench.run_bench((5,), repeat=1, ticks=5, attempts=2)
+        bench.run_bench((5,), repeat=1, ticks=5, attempts=2, realtime_ns=(), large_n=None)
+
+
+def r_vectorised(result: dict) -> float:
+    (r,) = result["results"]
+    return r["vectorised"]["ticks_per_s"]
+
+
+def test_largest_realtime_n_stops_at_the_first_failure():
+    from tools.bench import largest_realtime_n
+
+    runs = [{"n": n, "passed": ok} for n, ok in ((20, False), (5, True), (10, True), (30, True))]
+    assert largest_realtime_n(runs) == 10
+    assert largest_realtime_n([{"n": 5, "passed": False}]) is None
 
 
 def test_a_failing_ceiling_run_ends_every_process(tmp_path):

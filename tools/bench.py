@@ -52,7 +52,15 @@ SCHEMA = "zflock-bench/1"
 DEFAULT_NS = (5, 20, 50)
 DEFAULT_REPEAT = 3
 QUICK_TICKS = 40
-REALTIME_NA = "n/a (no realtime clock)"
+REALTIME_HZ = 20.0  # agents' control rate of the realtime measurement
+REALTIME_NS = (5, 10, 20, 30, 50)
+REALTIME_S = 3.0  # wall seconds of each realtime run (after readiness)
+REALTIME_MISSED_LIMIT = 0.01  # a realtime run passes with fewer missed deadlines than this share
+REALTIME_NOT_RUN = "not measured"
+VECTORISED_N = 1000
+VECTORISED_TICKS = 300
+PER_AGENT_TICKS_LARGE = 20  # the per-agent reference at VECTORISED_N: a few ticks suffice for a rate
+LARGE_JITTER = 0.02  # m: a 1000-agent patch starts near its shape (see tools.lattice)
 DEFAULT_ATTEMPTS = 3
 PROFILE_TOP = 15
 PROFILE_TICKS = 500  # a longer run than the bench's, so that start-up weighs little
@@ -283,6 +291,81 @@ def reference_once(scenario) -> dict:
     return {"ticks_per_s": scenario.ticks / metrics["wall_s"], "wall_s": metrics["wall_s"]}
 
 
+def vectorised_once(scenario) -> dict:
+    from tools.vectorised import run_vectorised
+
+    metrics, _ = run_vectorised(scenario)
+    return {"ticks_per_s": scenario.ticks / metrics["wall_s"], "wall_s": metrics["wall_s"]}
+
+
+def large_reference(n: int, ticks: int, repeat: int, log: Callable[[str], None]) -> dict:
+    """Steps/s of the vectorised reference at ``n`` agents (``ticks`` per run, ``repeat``
+    runs, median) next to the per-agent reference on the first ``PER_AGENT_TICKS_LARGE``
+    ticks of the same scenario (one run)."""
+    from world.scenario import _replace
+
+    scenario, _ = lattice_scenario(n, ticks=ticks, jitter=LARGE_JITTER)
+    vec = [vectorised_once(scenario) for _ in range(repeat)]
+    short = min(ticks, PER_AGENT_TICKS_LARGE)
+    per_agent = reference_once(_replace(scenario, duration=(short - 1) * scenario.dt))
+    out = {
+        "n": n,
+        "edges": scenario.a,
+        "vectorised": {"ticks": ticks, "ticks_per_s": _median([v["ticks_per_s"] for v in vec]), "runs": vec},
+        "per_agent": {"ticks": short, **per_agent},
+    }
+    log(
+        f"N={n}: vectorised reference {out['vectorised']['ticks_per_s']:.0f} steps/s, "
+        f"per-agent reference {per_agent['ticks_per_s']:.1f} steps/s"
+    )
+    return out
+
+
+def realtime_once(scenario, source: Path, folder: Path) -> dict:
+    """A realtime run: the agents' missed deadlines from their REPORTs (metrics.json)."""
+    from tools.launcher import launch_run
+
+    result = launch_run(scenario, str(source), folder)
+    if not result.ok:
+        raise BenchError(f"run {folder}: {result.failure} (logs: {folder / 'logs'})")
+    rt = result.metrics["realtime"]
+    agents = list(rt["agents"].values())
+    reports = [a["report"] for a in agents if a.get("report")]
+    if len(reports) != scenario.n:
+        raise BenchError(f"run {folder}: {len(reports)} of {scenario.n} agents sent their REPORT")
+    steps = sum(a["steps"] for a in agents)
+    missed = sum(a["missed_deadlines"] for a in agents)
+    # a missed deadline is a control slot that went by without a step of its own
+    shares = [a["missed_deadlines"] / max(1, a["steps"] + a["missed_deadlines"]) for a in agents]
+    return {
+        "n": scenario.n,
+        "control_hz": rt["control_hz"],
+        "world_hz": rt["world_hz"],
+        "wall_s": result.metrics["loop_wall_s"],
+        "ready_s": result.metrics["ready_s"],
+        "agent_steps": steps,
+        "missed_deadlines": missed,
+        "missed_share": missed / max(1, steps + missed),
+        "worst_agent_missed_share": max(shares),
+        "halts": sum(a["halts"] for a in agents),
+        "world_steps": rt["world"]["steps"],
+        "world_missed_deadlines": rt["world"]["missed_deadlines"],
+        "agent_step_cpu_us": statistics.median(r["step_cpu_us"] for r in reports),
+        "agent_process_cpu_per_step_us": statistics.median(r["process_cpu_per_step_us"] for r in reports),
+        "passed": missed / max(1, steps + missed) < REALTIME_MISSED_LIMIT,
+    }
+
+
+def largest_realtime_n(runs: list[dict]) -> int | None:
+    """The largest N whose realtime run passed, every smaller N measured having passed too."""
+    best = None
+    for r in sorted(runs, key=lambda r: r["n"]):
+        if not r["passed"]:
+            break
+        best = r["n"]
+    return best
+
+
 # --------------------------------------------------------------------------------------
 # Profile of one agent process
 
@@ -379,6 +462,9 @@ def run_bench(
     workdir: Path | None = None,
     profile_n: int | None = None,
     attempts: int = DEFAULT_ATTEMPTS,
+    realtime_ns: tuple[int, ...] = REALTIME_NS,
+    realtime_s: float = REALTIME_S,
+    large_n: int | None = VECTORISED_N,
     log: Callable[[str], None] = lambda line: None,
 ) -> dict:
     """Run the benchmark; returns the JSON-ready result.
@@ -388,6 +474,11 @@ def run_bench(
     profiled real run of that N (see :func:`profile_agent`). A run that fails is run again,
     up to ``attempts`` times in all; every failure is logged and listed in ``failed_runs``
     (a failure is a finding, never a measurement).
+
+    ``realtime_ns``: realtime runs of ``realtime_s`` wall seconds with agents at
+    ``REALTIME_HZ``, in ascending N, up to the first whose agents miss
+    ``REALTIME_MISSED_LIMIT`` or more of their deadlines (empty: none). ``large_n``: the
+    vectorised reference at that N against the per-agent one (None: skipped).
     """
     if repeat < 1 or attempts < 1:
         raise ValueError(f"repeat and attempts must be >= 1, got {repeat} and {attempts}")
@@ -410,7 +501,7 @@ def run_bench(
     root.mkdir(parents=True, exist_ok=True)
     try:
         scenarios = {n: _lattice_file(root, n, ticks or default_ticks(n), "bench") for n in ns}
-        runs = {n: {"ceiling": [], "real": [], "reference": []} for n in ns}
+        runs = {n: {"ceiling": [], "real": [], "reference": [], "vectorised": []} for n in ns}
         for r in range(repeat):
             for n in ns:
                 scenario, source = scenarios[n]
@@ -425,11 +516,28 @@ def run_bench(
                         )
                     )
                 runs[n]["reference"].append(reference_once(scenario))
-                c, x, f = (runs[n][k][-1]["ticks_per_s"] for k in ("ceiling", "real", "reference"))
+                runs[n]["vectorised"].append(vectorised_once(scenario))
+                c, x, f, v = (runs[n][k][-1]["ticks_per_s"] for k in ("ceiling", "real", "reference", "vectorised"))
                 log(
                     f"repeat {r + 1}/{repeat}  N={n:<3d} ceiling {c:7.1f}  real {x:7.1f}  "
-                    f"reference {f:7.1f} ticks/s  (real/ceiling {x / c:.2f})"
+                    f"reference {f:7.1f}  vectorised {v:7.0f} ticks/s  (real/ceiling {x / c:.2f})"
                 )
+        realtime_runs = []
+        for n in sorted(realtime_ns):
+            rt_ticks = int(round(realtime_s / 0.01)) + 1
+            scenario, source = _lattice_file(root, n, rt_ticks, "realtime", control_hz=REALTIME_HZ)
+            run = attempt(
+                f"realtime N={n}", root / f"realtime-n{n}", lambda folder: realtime_once(scenario, source, folder)
+            )
+            realtime_runs.append(run)
+            log(
+                f"realtime N={n:<3d} {REALTIME_HZ:g} Hz: {run['missed_deadlines']} of "
+                f"{run['agent_steps'] + run['missed_deadlines']} deadlines missed ({run['missed_share']:.2%}), "
+                f"world late {run['world_missed_deadlines']} of {run['world_steps']}"
+            )
+            if not run["passed"]:
+                break
+        realtime_by_n = {r["n"]: r for r in realtime_runs}
         results = []
         for n in ns:
             scenario, _ = scenarios[n]
@@ -448,6 +556,7 @@ def run_bench(
                     "ceiling": ceiling,
                     "real": real,
                     "reference": _summary(runs[n]["reference"]),
+                    "vectorised": _summary(runs[n]["vectorised"]),
                     "real_over_ceiling": _median(paired),
                     "real_over_ceiling_per_repeat": paired,
                     "real_over_ceiling_of_medians": real["ticks_per_s"] / ceiling["ticks_per_s"],
@@ -457,9 +566,15 @@ def run_bench(
                     "message_bytes": {"real": cpu["message_bytes"], "ceiling": runs[n]["ceiling"][0]["message_bytes"]},
                     "startup_to_ready_s": real["ready_s"],
                     "agent_peak_rss_mb": real["agent_peak_rss_mb"]["max"],
-                    "realtime_20hz": REALTIME_NA,
+                    "realtime_20hz": (
+                        f"{realtime_by_n[n]['missed_share']:.1%} missed" if n in realtime_by_n else REALTIME_NOT_RUN
+                    ),
                 }
             )
+        large = None
+        if large_n is not None:
+            log(f"vectorised reference, N={large_n}")
+            large = large_reference(large_n, ticks or VECTORISED_TICKS, repeat, log)
         profile = None
         if profile_n is not None:
             scenario, source = _lattice_file(root, profile_n, ticks or PROFILE_TICKS, "profile")
@@ -489,15 +604,26 @@ def run_bench(
         },
         "load_average": {"start": load_start, "end": _load()},
         "results": results,
-        "realtime": {"largest_n_at_20hz_under_1pct_missed": REALTIME_NA},
+        "realtime": {
+            "control_hz": REALTIME_HZ,
+            "world_hz": 100.0,
+            "seconds": realtime_s,
+            "missed_limit": REALTIME_MISSED_LIMIT,
+            "ns": sorted(realtime_ns),
+            "runs": realtime_runs,
+            "largest_n_at_20hz_under_1pct_missed": (
+                largest_realtime_n(realtime_runs) if realtime_runs else REALTIME_NOT_RUN
+            ),
+        },
+        "large_reference": large,
         "failed_runs": failed_runs,
         "profile": profile,
         "bench_wall_s": time.perf_counter() - started,
     }
 
 
-def _lattice_file(root: Path, n: int, ticks: int, prefix: str):
-    scenario, text = lattice_scenario(n, ticks=ticks)
+def _lattice_file(root: Path, n: int, ticks: int, prefix: str, control_hz: float | None = None):
+    scenario, text = lattice_scenario(n, ticks=ticks, control_hz=control_hz)
     source = root / f"{prefix}-lattice-{n}.toml"
     source.write_text(text)
     return scenario, source
@@ -530,7 +656,7 @@ def bench_table(result: dict) -> Table:
     )
     for header in (
         "N", "edges", "ticks", "ceiling\nticks/s", "real\nticks/s", "real/\nceiling", "reference\nticks/s",
-        "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready\ns", "realtime\n20 Hz",
+        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready\ns", "realtime\n20 Hz",
     ):
         table.add_column(header, justify="right")
     for r in result["results"]:
@@ -543,12 +669,46 @@ def bench_table(result: dict) -> Table:
             f"{r['real']['ticks_per_s']:.0f}",
             f"{r['real_over_ceiling']:.2f}",
             f"{r['reference']['ticks_per_s']:.0f}",
+            f"{r['vectorised']['ticks_per_s']:.0f}",
             f"{step['median_us']:.0f} / {step['p99_us']:.0f}",
             f"{r['agent_peak_rss_mb']:.1f}",
             f"{r['startup_to_ready_s']:.2f}",
             r["realtime_20hz"],
         )
     return table
+
+
+def realtime_table(result: dict) -> Table:
+    rt = result["realtime"]
+    table = Table(
+        title=(
+            f"realtime: agents at {rt['control_hz']:g} Hz, world at {rt['world_hz']:g} Hz, {rt['seconds']:g} s each; "
+            f"largest N under {rt['missed_limit']:.0%} missed deadlines: {rt['largest_n_at_20hz_under_1pct_missed']}"
+        ),
+        caption="missed: control slots without a step of their own (the agents' REPORTs), of all agents' slots",
+    )
+    for header in ("N", "missed", "worst agent", "halts", "world late", "ready s", "step CPU us", "agent CPU us/step"):
+        table.add_column(header, justify="right")
+    for r in rt["runs"]:
+        table.add_row(
+            str(r["n"]),
+            f"{r['missed_deadlines']} ({r['missed_share']:.2%})",
+            f"{r['worst_agent_missed_share']:.1%}",
+            str(r["halts"]),
+            f"{r['world_missed_deadlines']} of {r['world_steps']}",
+            f"{r['ready_s']:.2f}",
+            f"{r['agent_step_cpu_us']:.0f}",
+            f"{r['agent_process_cpu_per_step_us']:.0f}",
+        )
+    return table
+
+
+def large_line(large: dict) -> str:
+    v, p = large["vectorised"], large["per_agent"]
+    return (
+        f"reference at N = {large['n']} ({large['edges']} edges): vectorised {v['ticks_per_s']:.0f} steps/s "
+        f"({v['ticks']} ticks, median of {len(v['runs'])}), per-agent {p['ticks_per_s']:.1f} steps/s ({p['ticks']} ticks)"
+    )
 
 
 def cpu_table(result: dict) -> Table:
@@ -613,6 +773,18 @@ def bench(
     attempts: Annotated[
         int, typer.Option("--attempts", min=1, help="runs of one measurement before giving up; failures are listed")
     ] = DEFAULT_ATTEMPTS,
+    realtime_n: Annotated[
+        Optional[list[int]],
+        typer.Option("--realtime-n", help="agent counts of the realtime runs (repeatable; default 5, 10, 20, 30, 50; 5 with --quick)"),
+    ] = None,
+    no_realtime: Annotated[bool, typer.Option("--no-realtime", help="skip the realtime runs")] = False,
+    realtime_seconds: Annotated[
+        Optional[float], typer.Option("--realtime-seconds", min=0.5, help=f"wall seconds per realtime run (default {REALTIME_S:g}; 1 with --quick)")
+    ] = None,
+    large_n: Annotated[
+        Optional[int], typer.Option("--large-n", min=2, help=f"N of the vectorised reference (default {VECTORISED_N}; 100 with --quick)")
+    ] = None,
+    no_large: Annotated[bool, typer.Option("--no-large", help="skip the large vectorised reference")] = False,
 ) -> None:
     """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process reference."""
     console = Console(highlight=False)
@@ -625,11 +797,17 @@ def bench(
         raise typer.Exit(2)
     repeat = repeat or (1 if quick else DEFAULT_REPEAT)
     ticks = ticks or (QUICK_TICKS if quick else None)
+    rt_ns = () if no_realtime else tuple(realtime_n) if realtime_n else ((5,) if quick else REALTIME_NS)
+    if any(x < 2 for x in rt_ns):
+        err.print("error: --realtime-n: every N must be >= 2", markup=False)
+        raise typer.Exit(2)
+    rt_s = realtime_seconds or (1.0 if quick else REALTIME_S)
+    large = None if no_large else large_n or (100 if quick else VECTORISED_N)
     err.print(f"benchmark: N = {', '.join(map(str, ns))}, {repeat} repetition(s)", markup=False)
     try:
         result = run_bench(
             ns, repeat=repeat, ticks=ticks, quick=quick, workdir=keep, profile_n=profile, attempts=attempts,
-            log=lambda line: err.print(line, markup=False),
+            realtime_ns=rt_ns, realtime_s=rt_s, large_n=large, log=lambda line: err.print(line, markup=False),
         )
     except BenchError as exc:
         err.print(f"error: {exc}", markup=False)
@@ -637,6 +815,10 @@ def bench(
     console.print(bench_table(result))
     for failed in result["failed_runs"]:
         console.print(f"failed and run again: {failed['run']} (attempt {failed['attempt']}): {failed['failure']}", markup=False)
+    if result["realtime"]["runs"]:
+        console.print(realtime_table(result))
+    if result["large_reference"]:
+        console.print(large_line(result["large_reference"]), markup=False)
     console.print(cpu_table(result))
     if result["profile"]:
         console.print(profile_table(result["profile"]))
