@@ -20,7 +20,7 @@ from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
 from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
 from agent.lifecycle import Presence, cpu_times
-from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.step import create_agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
 
@@ -221,6 +221,7 @@ def run_agent(
 
     # --- lockstep -------------------------------------------------------------------
     inbox_view = AgentInbox(cfg, faults)
+    step = create_agent_step(cfg)
     report.lockstep_cpu_start = cpu_times()
     state = initial_state(cfg, first)
     estimate = outgoing_estimate(cfg, state, 0)
@@ -246,7 +247,7 @@ def run_agent(
         else:
             held = [estimates[j][seq] if seq is not None else None for j, seq in zip(neighbours, use.estimates)]
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
-            result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+            result = step(state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
             state, estimate, command = result.state, result.estimate, result.command
         # repeats cover the previous estimate too: a neighbour one tick behind still needs it
         previous = last_sent[-2] if len(last_sent) > 1 else last_sent[0]

@@ -36,7 +36,7 @@ from agent.body import Body
 from agent.config import AgentConfig
 from agent.lifecycle import Presence
 from agent.process import AgentError
-from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.step import create_agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Estimate, Keys, Kind, Timing, WireError
 
@@ -235,6 +235,7 @@ def run_realtime_agent(
             if not (box.started or report.stop_reason or box.failure):
                 box.changed.wait(retry_s)
 
+    step = create_agent_step(cfg)
     first, _ = body.newest()
     state = initial_state(cfg, first)
     # The initial estimate counts as computed from the first measurement (tick + 1 convention).
@@ -272,8 +273,7 @@ def run_realtime_agent(
             compute, sensing_tick, ages = 0.0, -1, [0] * len(neighbours)
         else:
             t0, c0 = time.perf_counter(), time.thread_time()
-            result = agent_step(
-                cfg,
+            result = step(
                 state,
                 sensing,
                 np.stack([e.estimates for e in received]),

@@ -22,7 +22,9 @@ into a limit cycle offset from the truth: on paper-target the estimate errors st
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -113,7 +115,7 @@ def agent_step(
     neighbour_velocities: np.ndarray,
     observed: np.ndarray | None = None,
 ) -> StepResult:
-    """Compute one tick.
+    """Compute one tick: ``create_agent_step(cfg)(state, sensing, ...)``.
 
     Parameters
     ----------
@@ -136,71 +138,126 @@ def agent_step(
         New state for the next tick, the command of this tick, and the message to the
         neighbours for the next tick.
     """
+    return create_agent_step(cfg)(state, sensing, neighbour_estimates, neighbour_velocities, observed)
+
+
+def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
+    """The control step of agent ``cfg``, with everything that depends on ``cfg`` alone
+    worked out once; called as ``step(state, sensing, neighbour_estimates,
+    neighbour_velocities, observed=None)`` with the arguments of :func:`agent_step`.
+
+    The arithmetic is the same, operation by operation, as composing the laws of
+    :mod:`agent.laws`; scalars are carried as Python floats (the same IEEE operations as on
+    numpy scalars, without their overhead).
+    """
     g = cfg.gains
-    heading = _own_heading(cfg, sensing)
-    p_ij = -_working_vectors(cfg, sensing, sensing.rel_positions)
-    z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances))
-    nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
-    if observed is not None:
-        nbr_est = nbr_est[observed]
-    nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
-    refs = None if sensing.references is None else _working_vectors(cfg, sensing, sensing.references)
+    me, dt, compass = cfg.agent_id, cfg.dt, cfg.compass
+    k_a, k_t, c_gain = g.k_a, g.k_t, g.c
+    d_sq = np.asarray(cfg.distances, dtype=float)
+    d_sq = d_sq * d_sq
+    n_est = cfg.n_estimates
+    neg_alpha = [-a for a in g.alpha]
+    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
+    sign_observer = cfg.observer == "sign"
+    neg_alpha_col = np.array(neg_alpha)[:, None]
     leader = cfg.is_target_leader
     observes = not (leader and cfg.leader_estimates == "measured")
+    flocking = cfg.law == "flocking"
+    paper_rate = cfg.theta_d_rate == "paper"
+    v_max, w_max = cfg.v_max, cfg.w_max
+    wrap, atan2, hypot, cos, sin = laws.wrap_angle, math.atan2, math.hypot, math.cos, math.sin
 
-    est = state.estimates
-    if observes:
-        sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
-        est_rate = np.empty_like(est)
-        for k in range(cfg.n_estimates):
-            s = laws.consensus_sum(est[k], nbr_est[:, k, :], None if refs is None else refs[k])
-            est_rate[k] = -g.alpha[k] * sigma(s)
+    def working(sensing: Sensing, body_vectors: np.ndarray) -> np.ndarray:
+        if not compass:
+            return body_vectors
+        return body_vectors @ laws.rotation(sensing.compass).T
 
-    if leader:
-        v_t, e_t = refs
-        u = g.k_t * e_t + v_t
-    else:
-        u = laws.formation_term(p_ij, z, g.k_a) + _estimate_feedthrough(cfg, est)
+    def feedthrough(est: np.ndarray) -> np.ndarray:
+        return est[0] if flocking else est[0] + k_t * est[1]
 
-    theta_tilde = laws.heading_error(u, heading)
-    v = laws.clamp(laws.speed(u, theta_tilde), cfg.v_max)
-    own_velocity = v * np.array([np.cos(heading), np.sin(heading)])
-    if leader:
-        # d/dt [v_T, e_T] = [a_T, v_T - p_n']
-        ref_rates = np.stack([_working_vectors(cfg, sensing, sensing.reference_rate), v_t - own_velocity])
-
-    if cfg.theta_d_rate == "paper":
-        if leader:
-            u_dot = ref_rates[0] + g.k_t * ref_rates[1]
+    def step(
+        state: AgentState,
+        sensing: Sensing,
+        neighbour_estimates: np.ndarray,
+        neighbour_velocities: np.ndarray,
+        observed: np.ndarray | None = None,
+    ) -> StepResult:
+        if compass:
+            heading = sensing.compass
+            rot_t = laws.rotation(heading).T
+            p_ij = -(sensing.rel_positions @ rot_t)
+            nbr_est, nbr_vel = neighbour_estimates, neighbour_velocities
+            refs = None if sensing.references is None else sensing.references @ rot_t
         else:
-            u_dot = laws.formation_term_rate(p_ij, z, g.k_a, own_velocity, nbr_vel) + _estimate_feedthrough(
-                cfg, est_rate
-            )
-        theta_d_rate = laws.theta_d_rate_paper(u, u_dot)
-    elif state.has_history:
-        theta_d_rate = laws.theta_d_rate_backward(theta_tilde, state.prev_theta_tilde, state.prev_w, cfg.dt)
-    else:
-        theta_d_rate = 0.0
+            heading = 0.0
+            p_ij = -sensing.rel_positions
+            nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
+            nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
+            refs = sensing.references
+        z = np.einsum("ij,ij->i", p_ij, p_ij) - d_sq
+        if observed is not None:
+            nbr_est = nbr_est[observed]
 
-    w = laws.clamp(laws.turn_rate(theta_tilde, theta_d_rate, g.c), cfg.w_max)
-    next_est = est + cfg.dt * est_rate if observes else refs + cfg.dt * ref_rates
-    if not cfg.compass:
-        # Carry frame-attached vectors into the next tick's body frame.
-        turn_back = laws.rotation(-w * cfg.dt).T
-        next_est = next_est @ turn_back
-        own_velocity = own_velocity @ turn_back
+        est = state.estimates
+        if observes:
+            # consensus_sum for every estimated signal at once (the same sums, row by row)
+            s = nbr_est.shape[0] * est - nbr_est.sum(axis=0)
+            if refs is not None:
+                s = s + (est - refs)
+            if sign_observer:
+                est_rate = neg_alpha_col * np.sign(s)
+            else:
+                est_rate = np.empty_like(est)
+                for k in range(n_est):
+                    est_rate[k] = neg_alpha[k] * sigma(s[k])
 
-    new_state = AgentState(
-        estimates=next_est,
-        velocity=own_velocity,
-        prev_theta_tilde=theta_tilde,
-        prev_w=w,
-        has_history=True,
-    )
-    command = Command(
-        sender=cfg.agent_id, tick=sensing.tick, v=v, w=w, theta_tilde=theta_tilde, u=u, estimates=est
-    )
-    return StepResult(new_state, command, outgoing_estimate(cfg, new_state, sensing.tick + 1))
+        if leader:
+            v_t, e_t = refs
+            u = k_t * e_t + v_t
+        else:
+            u = -k_a * (z @ p_ij) + feedthrough(est)
+        ux, uy = u.tolist()
+
+        theta_tilde = 0.0 if ux == 0.0 and uy == 0.0 else wrap(heading - atan2(uy, ux))
+        v = hypot(ux, uy) * cos(theta_tilde)
+        if v_max is not None:
+            v = min(max(v, -v_max), v_max)
+        own_velocity = np.array([v * cos(heading), v * sin(heading)])
+        if leader:
+            # d/dt [v_T, e_T] = [a_T, v_T - p_n']
+            ref_rates = np.stack([working(sensing, sensing.reference_rate), v_t - own_velocity])
+
+        if paper_rate:
+            if leader:
+                u_dot = ref_rates[0] + k_t * ref_rates[1]
+            else:
+                rel_vel = own_velocity - nbr_vel
+                along = np.einsum("ij,ij->i", p_ij, rel_vel)
+                u_dot = -k_a * (z @ rel_vel + 2.0 * (along @ p_ij)) + feedthrough(est_rate)
+            dx, dy = u_dot.tolist()
+            norm_sq = ux * ux + uy * uy
+            theta_d_rate = 0.0 if norm_sq == 0.0 else (ux * dy - uy * dx) / norm_sq
+        elif state.has_history:
+            theta_d_rate = laws.theta_d_rate_backward(theta_tilde, state.prev_theta_tilde, state.prev_w, dt)
+        else:
+            theta_d_rate = 0.0
+
+        w = -c_gain * theta_tilde + theta_d_rate
+        if w_max is not None:
+            w = min(max(w, -w_max), w_max)
+        next_est = est + dt * est_rate if observes else refs + dt * ref_rates
+        if not compass:
+            # Carry frame-attached vectors into the next tick's body frame.
+            turn_back = laws.rotation(-w * dt).T
+            next_est = next_est @ turn_back
+            own_velocity = own_velocity @ turn_back
+
+        new_state = AgentState(next_est, own_velocity, theta_tilde, w, True)
+        tick = sensing.tick
+        command = Command(me, tick, v, w, theta_tilde, u, est)
+        return StepResult(new_state, command, Estimate(me, tick + 1, next_est, own_velocity))
+
+    return step
 
 
 def _estimate_feedthrough(cfg: AgentConfig, est: np.ndarray) -> np.ndarray:

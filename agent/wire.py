@@ -42,6 +42,7 @@ class Kind(IntEnum):
     POSES = 15  # pose feed (motion capture bridge) -> world in tracker mode
 
 FAULT_ACTIONS = ("set", "clear", "show")
+_KINDS = {int(k): k for k in Kind}
 
 
 class WireError(ValueError):
@@ -355,11 +356,11 @@ class Codec:
             raise WireError("version")
         if run_id != self.run_id:
             raise WireError("run id")
-        if type(kind) is not int or kind not in Kind._value2member_map_:
+        kind = _KINDS.get(kind) if type(kind) is int else None
+        if kind is None:
             raise WireError("kind")
         if type(sender) is not int or sender < 0 or type(tick) is not int or not isinstance(body, list):
             raise WireError("header")
-        kind = Kind(kind)
         try:
             return kind, sender, tick, self._body(kind, sender, tick, body)
         except WireError:
@@ -368,6 +369,38 @@ class Codec:
             raise WireError(f"{kind.name.lower()} body") from exc
 
     def _body(self, kind: Kind, sender: int, tick: int, body: list) -> object:
+        # the lockstep kinds first: they are nearly every message
+        if kind is Kind.SENSE:
+            t, rel_pos, rel_head, compass, refs, ref_rate = body
+            rel_head = _vector(rel_head, None)
+            return Sensing(
+                tick=tick,
+                t=_finite(t),
+                rel_positions=_vector(rel_pos, 2 * rel_head.size).reshape(-1, 2),
+                rel_headings=rel_head,
+                compass=None if compass is None else _finite(compass),
+                references=None if refs is None else _vector(refs, 2 * self.k).reshape(self.k, 2),
+                reference_rate=None if ref_rate is None else _vector(ref_rate, 2),
+            )
+        if kind is Kind.ESTIMATE:
+            estimates, velocity = body
+            return Estimate(
+                sender=sender,
+                tick=tick,
+                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
+                velocity=_vector(velocity, 2),
+            )
+        if kind is Kind.COMMAND:
+            v, w, theta_tilde, u, estimates = body
+            return Command(
+                sender=sender,
+                tick=tick,
+                v=_finite(v),
+                w=_finite(w),
+                theta_tilde=_finite(theta_tilde),
+                u=_vector(u, 2),
+                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
+            )
         if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK):
             return None
         if kind is Kind.FAULT_REQUEST:
@@ -414,41 +447,11 @@ class Codec:
                 _int_vector(sensing_tick, size),
                 _int_vector(ages, size * m).reshape(size, m),
             )
-        if kind is Kind.POSES:
-            t, ids, flat = body
-            if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
-                raise WireError("poses body")
-            return PoseFrame(tick, _finite(t), tuple(ids), _vector(flat, 3 * len(ids)).reshape(-1, 3))
-        if kind is Kind.SENSE:
-            t, rel_pos, rel_head, compass, refs, ref_rate = body
-            rel_head = _vector(rel_head, None)
-            return Sensing(
-                tick=tick,
-                t=_finite(t),
-                rel_positions=_vector(rel_pos, 2 * rel_head.size).reshape(-1, 2),
-                rel_headings=rel_head,
-                compass=None if compass is None else _finite(compass),
-                references=None if refs is None else _vector(refs, 2 * self.k).reshape(self.k, 2),
-                reference_rate=None if ref_rate is None else _vector(ref_rate, 2),
-            )
-        if kind is Kind.ESTIMATE:
-            estimates, velocity = body
-            return Estimate(
-                sender=sender,
-                tick=tick,
-                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
-                velocity=_vector(velocity, 2),
-            )
-        v, w, theta_tilde, u, estimates = body
-        return Command(
-            sender=sender,
-            tick=tick,
-            v=_finite(v),
-            w=_finite(w),
-            theta_tilde=_finite(theta_tilde),
-            u=_vector(u, 2),
-            estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
-        )
+        # Kind.POSES, the last one
+        t, ids, flat = body
+        if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
+            raise WireError("poses body")
+        return PoseFrame(tick, _finite(t), tuple(ids), _vector(flat, 3 * len(ids)).reshape(-1, 3))
 
 
 def _ints(values) -> list[int]:

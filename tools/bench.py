@@ -12,7 +12,7 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
 
 Every process also reports the CPU its lockstep loop used (all threads, and the loop's own
 thread), so the bench shows per tick where the time goes: world, agents, Zenoh's threads.
-Then, per N, the control step's CPU time: :func:`agent.step.agent_step` timed with the
+Then, per N, the control step's CPU time: the step of :func:`agent.step.create_agent_step` timed with the
 calling thread's CPU clock on the inputs of a reference run of the same scenario, and, on
 the same messages, the wire codec's encode and decode. ``--profile N`` adds a real run with
 the busiest agent's loop under cProfile (:mod:`tools.cpuprof`).
@@ -66,7 +66,7 @@ PROFILE_TOP = 15
 PROFILE_TICKS = 500  # a longer run than the bench's, so that start-up weighs little
 # what the profile summary adds up, per tick: name -> substrings of the function's label
 PROFILE_FOCUS = {
-    "agent_step": ("step.py", "(agent_step)"),
+    "agent_step": ("step.py", "(step)"),
     "receive (decode, bookkeeping)": ("process.py", "(receive)"),
     "Codec.decode": ("wire.py", "(decode)"),
     "Codec.estimate (encode)": ("wire.py", "(estimate)"),
@@ -133,7 +133,7 @@ def _dist_us(samples_ns: list[int]) -> dict:
 def control_step_cpu(scenario) -> dict:
     """Thread-CPU time of every ``agent_step`` call of an in-process run of ``scenario``,
     of the world's own work per tick, and of packing and decoding every real message."""
-    from agent.step import agent_step, initial_state, outgoing_estimate
+    from agent.step import create_agent_step, initial_state, outgoing_estimate
     from agent.wire import Codec
     from world.model import WorldModel
     from world.record import Recorder
@@ -144,6 +144,7 @@ def control_step_cpu(scenario) -> dict:
     run_id = "r00000000"  # as long as a real run id, so message sizes match
     configs = [scenario.agent_config(i + 1, run_id) for i in range(scenario.n)]
     neighbours = [np.array(c.neighbours) - 1 for c in configs]
+    steps = [create_agent_step(c) for c in configs]
     codec = Codec(run_id, configs[0].n_estimates)
     step_ns: list[int] = []
     world_ns: list[int] = []
@@ -175,7 +176,7 @@ def control_step_cpu(scenario) -> dict:
             estimates = np.stack([m.estimates for m in nbr])
             velocities = np.stack([m.velocity for m in nbr])
             t0 = clock()
-            result = agent_step(cfg, states[i], sensings[i], estimates, velocities)
+            result = steps[i](states[i], sensings[i], estimates, velocities)
             step_ns.append(clock() - t0)
             results.append(result)
         for s, r in zip(sensings, results):

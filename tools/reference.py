@@ -14,7 +14,7 @@ from pathlib import Path
 
 from agent.faults import Faults, fault_ledger, run_links
 from agent.inbox import AgentInbox, CommandInbox, applied_commands, frozen_beat, neighbour_arrays, sensing_for
-from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.step import create_agent_step, initial_state, outgoing_estimate
 from world.model import WorldModel
 from world.record import Recorder, prepare_run_folder, write_results
 from world.scenario import Scenario
@@ -41,6 +41,7 @@ def run_reference(
     recorder = Recorder(world, out)
     faults = faults or Faults(scenario.faults, scenario.dt, scenario.seed)
     configs = [scenario.agent_config(i + 1, run_id) for i in range(scenario.n)]
+    steps = [create_agent_step(c) for c in configs]
     inboxes = [AgentInbox(c, faults) for c in configs]
     command_inbox = CommandInbox(scenario.n, faults)
     # what each agent has sent and sensed, and the world has received, by tick
@@ -69,7 +70,7 @@ def run_reference(
                 else:
                     held = [None if seq is None else sent[j - 1][seq] for j, seq in zip(cfg.neighbours, use.estimates)]
                     sensing = sensing_for(sensed[i][use.sense], tick, scenario.dt)
-                    result = agent_step(cfg, states[i], sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+                    result = steps[i](states[i], sensing, *neighbour_arrays(cfg, held), observed=use.observed)
                     states[i], estimate, command = result.state, result.estimate, result.command
                     last_command[i] = command
                 sent[i][tick + 1] = estimate

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from agent.wire import Command, Sensing
-from world.kinematics import clamp_inputs, unicycle_step
+from world.kinematics import clamp_inputs, unicycle_step, wrap_angles
 from world.scenario import Scenario
-from world.sensing import measure
+from world.sensing import measure, to_body
 
 
 class WorldModel:
@@ -31,6 +31,10 @@ class WorldModel:
         self.poses = scenario.resolved_initial_poses().copy()
         self.noise_rng = np.random.default_rng([scenario.seed, 1])
         self.neighbours = [scenario.neighbours(i) for i in range(scenario.n)]
+        # every agent's neighbour list back to back: arc e runs from _src[e] to _dst[e]
+        self._dst = np.concatenate(self.neighbours).astype(int)
+        self._src = np.repeat(np.arange(scenario.n), [len(nb) for nb in self.neighbours])
+        self._splits = np.cumsum([len(nb) for nb in self.neighbours])[:-1]
         self.pinned = np.array([i + 1 in scenario.pinned for i in range(scenario.n)])
         self.target = None if scenario.target is None else scenario.target.start(self.poses, scenario.dt)
 
@@ -65,6 +69,8 @@ class WorldModel:
         """
         s, t = self.scenario, self.time(tick)
         refs, rate = self.reference(tick), self.reference_rate(tick)
+        if not s.noise.active:
+            return self._sense_exact(tick, t, refs, rate)
         return [
             measure(
                 self.poses,
@@ -80,6 +86,33 @@ class WorldModel:
             )
             for i in range(s.n)
         ]
+
+    def _sense_exact(self, tick: int, t: float, refs: np.ndarray, rate: np.ndarray | None) -> list[Sensing]:
+        """:func:`world.sensing.measure` without noise for every agent at once: the same
+        operations on the arcs of all agents together, so the same numbers."""
+        poses, src, dst = self.poses, self._src, self._dst
+        theta = poses[:, 2]
+        c, s = np.cos(theta)[src], np.sin(theta)[src]
+        x = poses[dst, 0] - poses[src, 0]
+        y = poses[dst, 1] - poses[src, 1]
+        rel_body = np.split(np.stack([c * x + s * y, -s * x + c * y], axis=-1), self._splits)
+        rel_heading = np.split(wrap_angles(theta[dst] - theta[src]), self._splits)
+        compass = self.scenario.compass
+        out = []
+        for i, heading in enumerate(theta.tolist()):
+            pinned = self.pinned[i]
+            out.append(
+                Sensing(
+                    tick=tick,
+                    t=t,
+                    rel_positions=rel_body[i],
+                    rel_headings=rel_heading[i],
+                    compass=heading if compass else None,
+                    references=to_body(refs, theta[i]) if pinned else None,
+                    reference_rate=to_body(rate, theta[i]) if pinned and rate is not None else None,
+                )
+            )
+        return out
 
     def inputs_of(self, commands: list[Command]) -> np.ndarray:
         """(N, 2) [v, w] of commands ordered by agent, after the actuator limits."""
