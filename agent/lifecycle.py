@@ -9,6 +9,10 @@ import sys
 import time
 
 PR_SET_PDEATHSIG = 1
+# Handshake messages and lockstep repeats are sent again at intervals that double from their
+# first value up to this, s: a repeat is for a loss or a late starter, both rare, and with
+# tens of processes on a few cores a fixed 20 ms beat would cost more CPU than the run itself.
+RETRY_CAP_S = 0.2
 
 
 def end_on_signals() -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
 from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for
-from agent.lifecycle import Presence, cpu_times
+from agent.lifecycle import RETRY_CAP_S, Presence, cpu_times
 from agent.step import create_agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
@@ -68,7 +68,8 @@ def run_agent(
     ``faults`` is the run's fault plan (default none): it decides which of the received
     messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
     messages it uses, so the run stays deterministic. While it waits, it sends its last two
-    estimates and its last command again every ``repeat_s``: over a lossy link (Zenoh over
+    estimates and its last command again after ``repeat_s`` of silence, then at doubling
+    intervals up to ``RETRY_CAP_S`` (so do the handshake's HELLO and READY): over a lossy link (Zenoh over
     UDP) a lost lockstep message is repeated instead of waited for forever; receivers key
     messages by tick, so a repeat changes nothing. (Under a fault plan that delays
     estimates by D ticks a receiver may need an older one than these: combine such plans
@@ -164,18 +165,21 @@ def run_agent(
         return source, kind, tick, body
 
     last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
+    repeat_after = [repeat_s]  # silence before the next repeat: doubles per repeat, reset each tick
 
     def receive_repeating(deadline: float):
-        """receive(), sending ``last_sent`` again every repeat_s of silence; raises
-        _Silence at ``deadline`` (monotonic s). Repeats from others do not move it."""
+        """receive(), sending ``last_sent`` again after repeat_s of silence, then after
+        twice as long, up to RETRY_CAP_S; raises _Silence at ``deadline`` (monotonic s).
+        Repeats from others do not move it."""
         while True:
             try:
-                return receive(max(0.0, min(repeat_s, deadline - time.monotonic())))
+                return receive(max(0.0, min(repeat_after[0], deadline - time.monotonic())))
             except _Silence:
                 if time.monotonic() >= deadline:
                     raise
                 for send, payload in last_sent:
                     send(payload)
+                repeat_after[0] = min(2.0 * repeat_after[0], RETRY_CAP_S)
 
     # --- readiness ------------------------------------------------------------------
     heard: set[int] = set()
@@ -183,6 +187,7 @@ def run_agent(
     first = None
     deadline = time.monotonic() + ready_timeout_s
     next_send = 0.0
+    retry = retry_s
     hello = codec.hello(me)
     ready = codec.ready(me, os.getpid())
     while first is None:
@@ -197,7 +202,8 @@ def run_agent(
             send_estimate(hello)
             if heard_world and len(heard) == len(neighbours):
                 send_command(ready)
-            next_send = now + retry_s
+            next_send = now + retry
+            retry = min(2.0 * retry, RETRY_CAP_S)
         try:
             msg = receive(max(0.0, next_send - now))
         except _Silence:
@@ -254,6 +260,7 @@ def run_agent(
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
         for send, payload in last_sent[1:]:
             send(payload)
+        repeat_after[0] = repeat_s
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq

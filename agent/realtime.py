@@ -235,7 +235,7 @@ def run_realtime_agent(
             if not (box.started or report.stop_reason or box.failure):
                 box.changed.wait(retry_s)
 
-    step = create_agent_step(cfg)
+    control_step = create_agent_step(cfg)
     first, _ = body.newest()
     state = initial_state(cfg, first)
     # The initial estimate counts as computed from the first measurement (tick + 1 convention).
@@ -273,7 +273,7 @@ def run_realtime_agent(
             compute, sensing_tick, ages = 0.0, -1, [0] * len(neighbours)
         else:
             t0, c0 = time.perf_counter(), time.thread_time()
-            result = step(
+            result = control_step(
                 state,
                 sensing,
                 np.stack([e.estimates for e in received]),

@@ -129,11 +129,14 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
         assert len(r[kind]["runs"]) == 1
     for kind in ("ceiling", "real"):
         assert _positive(r[kind]["ready_s"]), kind
+        # from the launch: the processes' start-up comes first
+        assert r[kind]["launch_to_ready_s"] > r[kind]["ready_s"], kind
         assert _positive(r[kind]["agent_peak_rss_mb"]["max"]), kind
         cpu = r[kind]["cpu_per_tick"]
         for key in ("wall_ms", "world_ms", "world_main_thread_ms", "agent_ms", "agent_main_thread_ms",
                     "all_processes_ms", "machine_share"):
             assert _positive(cpu[key]), (kind, key)
+    assert r["startup_to_ready_s"] == r["real"]["launch_to_ready_s"] and r["world_ready_s"] == r["real"]["ready_s"]
     for key in ("real_over_ceiling", "real_over_ceiling_of_medians", "startup_to_ready_s", "agent_peak_rss_mb"):
         assert _positive(r[key]), key
     step = r["control_step_cpu_us"]
@@ -159,6 +162,7 @@ def _fake_run(rate: float) -> dict:
     return {
         "ticks_per_s": rate,
         "ready_s": 1.0,
+        "launch_to_ready_s": 2.0,
         "loop_wall_s": 1.0,
         "wall_s": 2.0,
         "agent_peak_rss_mb": {"median": 40.0, "max": 41.0},

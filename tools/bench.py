@@ -240,6 +240,7 @@ def _cpu_per_tick(world: dict, agents: list[dict], ticks: int, loop_wall_s: floa
 def ceiling_once(scenario, source: Path, folder: Path) -> dict:
     from tools.ceiling import CeilingError, run_ceiling
 
+    launched = time.time()
     try:
         r = run_ceiling(scenario, str(source), folder)
     except CeilingError as exc:
@@ -248,6 +249,7 @@ def ceiling_once(scenario, source: Path, folder: Path) -> dict:
     return {
         "ticks_per_s": r["ticks_per_s"],
         "ready_s": r["ready_s"],
+        "launch_to_ready_s": r["ready_at_unix_s"] - launched,
         "loop_wall_s": r["loop_wall_s"],
         "wall_s": r["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
@@ -265,6 +267,7 @@ def ceiling_once(scenario, source: Path, folder: Path) -> dict:
 def real_once(scenario, source: Path, folder: Path, python: str = sys.executable) -> dict:
     from tools.launcher import launch_run
 
+    launched = time.time()
     result = launch_run(scenario, str(source), folder, python=python)
     if not result.ok:
         raise BenchError(f"run {folder}: {result.failure} (logs: {folder / 'logs'})")
@@ -276,6 +279,7 @@ def real_once(scenario, source: Path, folder: Path, python: str = sys.executable
     return {
         "ticks_per_s": m["ticks_per_s"],
         "ready_s": m["ready_s"],
+        "launch_to_ready_s": m["ready_at_unix_s"] - launched,
         "loop_wall_s": m["loop_wall_s"],
         "wall_s": m["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
@@ -445,6 +449,7 @@ def _summary(runs: list[dict]) -> dict:
     out = {"ticks_per_s": _median([r["ticks_per_s"] for r in runs])}
     if "ready_s" in runs[0]:
         out["ready_s"] = _median([r["ready_s"] for r in runs])
+        out["launch_to_ready_s"] = _median([r["launch_to_ready_s"] for r in runs])
         out["agent_peak_rss_mb"] = {
             "median": _median([r["agent_peak_rss_mb"]["median"] for r in runs]),
             "max": max(r["agent_peak_rss_mb"]["max"] for r in runs),
@@ -565,7 +570,8 @@ def run_bench(
                     "world_tick_cpu_us": cpu["world_tick"],
                     "codec_cpu_us": cpu["codec"],
                     "message_bytes": {"real": cpu["message_bytes"], "ceiling": runs[n]["ceiling"][0]["message_bytes"]},
-                    "startup_to_ready_s": real["ready_s"],
+                    "startup_to_ready_s": real["launch_to_ready_s"],
+                    "world_ready_s": real["ready_s"],
                     "agent_peak_rss_mb": real["agent_peak_rss_mb"]["max"],
                     "realtime_20hz": (
                         f"{realtime_by_n[n]['missed_share']:.1%} missed" if n in realtime_by_n else REALTIME_NOT_RUN
@@ -657,7 +663,7 @@ def bench_table(result: dict) -> Table:
     )
     for header in (
         "N", "edges", "ticks", "ceiling\nticks/s", "real\nticks/s", "real/\nceiling", "reference\nticks/s",
-        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready\ns", "realtime\n20 Hz",
+        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready s\nfrom launch", "realtime\n20 Hz",
     ):
         table.add_column(header, justify="right")
     for r in result["results"]:

@@ -30,7 +30,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from agent.lifecycle import cpu_since, cpu_times
+from agent.lifecycle import RETRY_CAP_S, cpu_since, cpu_times
 from agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
 
 RETRY_S = 0.02
@@ -110,6 +110,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
     probe = codec.probe()
     deadline = time.monotonic() + READY_TIMEOUT_S
     next_send = 0.0
+    retry = RETRY_S
     while len(ready) < n:
         now = time.monotonic()
         if now >= deadline:
@@ -118,11 +119,13 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
             for i in ids:
                 if i not in ready:
                     send[i](probe)
-            next_send = now + RETRY_S
+            next_send = now + retry
+            retry = min(2.0 * retry, RETRY_CAP_S)  # as a real run's handshake
         head = receive(max(0.0, next_send - now))
         if head is not None and head[0] == Kind.READY:
             ready.add(head[1])
     ready_s = time.perf_counter() - start
+    ready_at = time.time()
 
     sense_bytes = command_bytes = 0
     loop_start = time.perf_counter()
@@ -162,6 +165,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
     return {
         "ticks": scenario.ticks,
         "ready_s": ready_s,
+        "ready_at_unix_s": ready_at,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
         "loop_cpu_s": loop_cpu,
@@ -215,6 +219,7 @@ def ceiling_agent(cfg, transport) -> dict:
     hello, ready = codec.hello(me), codec.ready(me, os.getpid())
     deadline = time.monotonic() + READY_TIMEOUT_S
     next_send = 0.0
+    retry = RETRY_S
     while 0 not in senses and not stopped:
         now = time.monotonic()
         if now >= deadline:
@@ -223,7 +228,8 @@ def ceiling_agent(cfg, transport) -> dict:
             send_estimate(hello)
             if -1 in senses and neighbours <= set().union(*heard.values()):
                 send_command(ready)
-            next_send = now + RETRY_S
+            next_send = now + retry
+            retry = min(2.0 * retry, RETRY_CAP_S)
         receive(max(0.0, next_send - now))
 
     estimate_bytes = 0

@@ -18,7 +18,7 @@ import numpy as np
 
 from agent.faults import Faults, fault_ledger, run_links
 from agent.inbox import CommandInbox, applied_commands
-from agent.lifecycle import cpu_since, cpu_times
+from agent.lifecycle import RETRY_CAP_S, cpu_since, cpu_times
 from agent.lifecycle import Presence
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
@@ -55,8 +55,9 @@ def run_world(
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
-    While it waits for commands it sends the tick's sensing again every ``repeat_s`` to the
-    agents it has not heard, and it repeats STOP until the agents have left: over a lossy
+    While it waits for commands it sends the tick's sensing again after ``repeat_s`` of
+    silence to the agents it has not heard (then at doubling intervals up to
+    ``RETRY_CAP_S``, as the PROBE of the handshake), and it repeats STOP until the agents have left: over a lossy
     link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
     codec = Codec(run_id, scenario.n_estimates)
@@ -135,6 +136,7 @@ def run_world(
         probe = codec.probe()
         deadline = time.monotonic() + ready_timeout_s
         next_send = 0.0
+        retry = retry_s
         while len(ready) < n:
             now = time.monotonic()
             if now >= deadline:
@@ -144,7 +146,8 @@ def run_world(
                 for i in agent_ids:
                     if i not in ready:
                         send_sense[i](probe)
-                next_send = now + retry_s
+                next_send = now + retry
+                retry = min(2.0 * retry, RETRY_CAP_S)
             try:
                 msg = receive(max(0.0, next_send - now))
             except _Silence:
@@ -152,6 +155,7 @@ def run_world(
             if msg is not None and msg[0] is Kind.READY:
                 ready[msg[1]] = msg[3]
         ready_s = time.perf_counter() - start
+        ready_at = time.time()  # wall clock: a launcher can tell its own start-up to readiness
 
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
@@ -188,21 +192,25 @@ def run_world(
             for i, payload in sent.items():
                 send_sense[i](payload)
             silent_until = time.monotonic() + silence_timeout_s
-            while not all(tick in c for c in commands):
+            waiting = sum(tick not in c for c in commands)
+            repeat_after = repeat_s
+            while waiting:
                 try:
-                    msg = receive(max(0.0, min(repeat_s, silent_until - time.monotonic())))
+                    msg = receive(max(0.0, min(repeat_after, silent_until - time.monotonic())))
                 except _Silence:
                     missing = [i for i in agent_ids if tick not in commands[i - 1]]
                     if time.monotonic() >= silent_until:
                         raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
                     for i in missing:
                         send_sense[i](sent[i])
+                    repeat_after = min(2.0 * repeat_after, RETRY_CAP_S)
                     continue
                 if msg is None:
                     continue
                 kind, sender, msg_tick, body = msg
                 if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1]:
                     commands[sender - 1][tick] = body
+                    waiting -= 1
                     silent_until = time.monotonic() + silence_timeout_s
                 elif kind is Kind.COMMAND:
                     repeated += 1  # agents repeat their last command while they wait
@@ -241,6 +249,7 @@ def run_world(
         "clock": scenario.clock,
         "run_id": run_id,
         "ready_s": ready_s,
+        "ready_at_unix_s": ready_at,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
         "loop_cpu_s": loop_cpu,
