@@ -140,7 +140,7 @@ def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
     the run completes and still equals the reference bit for bit; the proxy's realised
     loss matches its plan. (Zenoh does not repeat route declarations, so the loss starts
     when the run reports its first tick, after readiness proved every route.)"""
-    scenario = shortened(paper, 0.6)
+    scenario = shortened(paper, 1.5)
     source = tmp_path / "scenario.toml"
     source.write_text(scenario_to_toml(scenario))
     world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
