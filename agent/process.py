@@ -68,8 +68,9 @@ def run_agent(
     ``faults`` is the run's fault plan (default none): it decides which of the received
     messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
     messages it uses, so the run stays deterministic. While it waits, it sends its last two
-    estimates and its last command again after ``repeat_s`` of silence, then at doubling
-    intervals up to ``RETRY_CAP_S`` (so do the handshake's HELLO and READY): over a lossy link (Zenoh over
+    estimates and its last command again ``repeat_s`` after sending them (or twice its usual
+    tick time, if longer), then at doubling intervals up to ``RETRY_CAP_S`` (so do the
+    handshake's HELLO and READY): over a lossy link (Zenoh over
     UDP) a lost lockstep message is repeated instead of waited for forever; receivers key
     messages by tick, so a repeat changes nothing. (Under a fault plan that delays
     estimates by D ticks a receiver may need an older one than these: combine such plans
@@ -165,21 +166,26 @@ def run_agent(
         return source, kind, tick, body
 
     last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
-    repeat_after = [repeat_s]  # silence before the next repeat: doubles per repeat, reset each tick
+    # [when (monotonic s), interval]: the next repeat of ``last_sent``; the interval doubles
+    # per repeat up to RETRY_CAP_S and starts again with each tick's messages
+    repeat = [0.0, repeat_s]
 
     def receive_repeating(deadline: float):
-        """receive(), sending ``last_sent`` again after repeat_s of silence, then after
-        twice as long, up to RETRY_CAP_S; raises _Silence at ``deadline`` (monotonic s).
-        Repeats from others do not move it."""
+        """receive(), sending ``last_sent`` again when its repeat is due; raises _Silence at
+        ``deadline`` (monotonic s). The schedule is by the clock, not by silence: others'
+        repeats must not keep an agent from repeating what they may be waiting for."""
         while True:
+            now = time.monotonic()
+            if now >= repeat[0]:
+                for send, payload in last_sent:
+                    send(payload)
+                repeat[1] = min(2.0 * repeat[1], RETRY_CAP_S)
+                repeat[0] = now + repeat[1]
             try:
-                return receive(max(0.0, min(repeat_after[0], deadline - time.monotonic())))
+                return receive(max(0.0, min(repeat[0], deadline) - now))
             except _Silence:
                 if time.monotonic() >= deadline:
                     raise
-                for send, payload in last_sent:
-                    send(payload)
-                repeat_after[0] = min(2.0 * repeat_after[0], RETRY_CAP_S)
 
     # --- readiness ------------------------------------------------------------------
     heard: set[int] = set()
@@ -234,8 +240,12 @@ def run_agent(
     command = None
     last_sent[:] = [(send_estimate, codec.estimate(estimate))]
     send_estimate(last_sent[0][1])
+    repeat[0] = time.monotonic() + repeat_s
     sensings = {0: first}  # tick -> Sensing, from the one last used on
     tick = 0
+    # A tick usually takes what the slowest process needs; a repeat sooner than twice that
+    # only costs every receiver CPU. Smoothed tick wall time, s:
+    typical_tick, tick_started = 0.0, time.monotonic()
     while True:
         use = inbox_view.at(tick)
         needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
@@ -260,7 +270,11 @@ def run_agent(
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
         for send, payload in last_sent[1:]:
             send(payload)
-        repeat_after[0] = repeat_s
+        now = time.monotonic()
+        typical_tick += 0.1 * ((now - tick_started) - typical_tick)
+        tick_started = now
+        repeat[1] = min(max(repeat_s, 2.0 * typical_tick), RETRY_CAP_S)
+        repeat[0] = now + repeat[1]
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq

@@ -168,21 +168,18 @@ class Swarm:
         p_ij = self._working(poses[:, None, :2] - poses[nbr, :2], theta)
         z = np.einsum("imk,imk->im", p_ij, p_ij) - top.d_sq
         z[~mask] = 0.0
-        rel_heading = wrap_angles(theta[nbr] - theta[:, None])
         est = self.estimates
         if s.compass:
             nbr_est, nbr_vel = est[nbr], self.velocity[nbr]
             heading = theta
         else:
+            rel_heading = wrap_angles(theta[nbr] - theta[:, None])
             c, sn = np.cos(rel_heading), np.sin(rel_heading)
             nbr_est = _rotate(est[nbr], c[:, :, None], sn[:, :, None])
             nbr_vel = _rotate(self.velocity[nbr], c, sn)
             heading = np.zeros(s.n)
         nbr_est = nbr_est * mask[:, :, None, None]
         refs = self._working(np.broadcast_to(world.reference(tick), est.shape), theta)  # used where pinned
-        observes = np.ones(s.n, dtype=bool)
-        if self.leader is not None and s.leader_estimates == "measured":
-            observes[self.leader] = False
 
         cons = top.degree[:, None, None] * est - nbr_est.sum(axis=1)
         cons[self.pinned] += est[self.pinned] - refs[self.pinned]
@@ -227,7 +224,8 @@ class Swarm:
         if s.w_max is not None:
             w = np.clip(w, -s.w_max, s.w_max)
         next_est = est + s.dt * est_rate
-        if self.leader is not None and not observes[self.leader]:
+        if self.leader is not None and s.leader_estimates == "measured":
+            # the leader sends its measurements, predicted one tick ahead, not an observer
             next_est[self.leader] = refs[self.leader] + s.dt * ref_rates
         if not s.compass:
             # Carry frame-attached vectors into the next tick's body frame: Rot(-w dt).

@@ -34,7 +34,8 @@ class WorldModel:
         # every agent's neighbour list back to back: arc e runs from _src[e] to _dst[e]
         self._dst = np.concatenate(self.neighbours).astype(int)
         self._src = np.repeat(np.arange(scenario.n), [len(nb) for nb in self.neighbours])
-        self._splits = np.cumsum([len(nb) for nb in self.neighbours])[:-1]
+        ends = np.cumsum([len(nb) for nb in self.neighbours]).tolist()
+        self._arcs = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]  # agent i's arcs
         self.pinned = np.array([i + 1 in scenario.pinned for i in range(scenario.n)])
         self.target = None if scenario.target is None else scenario.target.start(self.poses, scenario.dt)
 
@@ -95,18 +96,18 @@ class WorldModel:
         c, s = np.cos(theta)[src], np.sin(theta)[src]
         x = poses[dst, 0] - poses[src, 0]
         y = poses[dst, 1] - poses[src, 1]
-        rel_body = np.split(np.stack([c * x + s * y, -s * x + c * y], axis=-1), self._splits)
-        rel_heading = np.split(wrap_angles(theta[dst] - theta[src]), self._splits)
+        rel_body = np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+        rel_heading = wrap_angles(theta[dst] - theta[src])
         compass = self.scenario.compass
         out = []
-        for i, heading in enumerate(theta.tolist()):
+        for i, (heading, arcs) in enumerate(zip(theta.tolist(), self._arcs)):
             pinned = self.pinned[i]
             out.append(
                 Sensing(
                     tick=tick,
                     t=t,
-                    rel_positions=rel_body[i],
-                    rel_headings=rel_heading[i],
+                    rel_positions=rel_body[arcs],
+                    rel_headings=rel_heading[arcs],
                     compass=heading if compass else None,
                     references=to_body(refs, theta[i]) if pinned else None,
                     reference_rate=to_body(rate, theta[i]) if pinned and rate is not None else None,

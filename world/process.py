@@ -55,8 +55,8 @@ def run_world(
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
-    While it waits for commands it sends the tick's sensing again after ``repeat_s`` of
-    silence to the agents it has not heard (then at doubling intervals up to
+    While it waits for commands it sends the tick's sensing again ``repeat_s`` after
+    sending it to the agents it has not heard (then at doubling intervals up to
     ``RETRY_CAP_S``, as the PROBE of the handshake), and it repeats STOP until the agents have left: over a lossy
     link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
@@ -194,16 +194,21 @@ def run_world(
             silent_until = time.monotonic() + silence_timeout_s
             waiting = sum(tick not in c for c in commands)
             repeat_after = repeat_s
+            next_repeat = time.monotonic() + repeat_after  # by the clock: traffic must not defer it
             while waiting:
-                try:
-                    msg = receive(max(0.0, min(repeat_after, silent_until - time.monotonic())))
-                except _Silence:
-                    missing = [i for i in agent_ids if tick not in commands[i - 1]]
-                    if time.monotonic() >= silent_until:
-                        raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
-                    for i in missing:
-                        send_sense[i](sent[i])
+                now = time.monotonic()
+                if now >= next_repeat:
+                    for i in agent_ids:
+                        if tick not in commands[i - 1]:
+                            send_sense[i](sent[i])
                     repeat_after = min(2.0 * repeat_after, RETRY_CAP_S)
+                    next_repeat = now + repeat_after
+                try:
+                    msg = receive(max(0.0, min(next_repeat, silent_until) - now))
+                except _Silence:
+                    if time.monotonic() >= silent_until:
+                        missing = [i for i in agent_ids if tick not in commands[i - 1]]
+                        raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
                     continue
                 if msg is None:
                     continue
