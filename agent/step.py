@@ -84,11 +84,6 @@ def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimat
     return Estimate(sender=cfg.agent_id, tick=tick, estimates=state.estimates, velocity=state.velocity)
 
 
-def _own_heading(cfg: AgentConfig, sensing: Sensing) -> float:
-    """The agent's heading in its working frame."""
-    return sensing.compass if cfg.compass else 0.0
-
-
 def _working_vectors(cfg: AgentConfig, sensing: Sensing, body_vectors: np.ndarray) -> np.ndarray:
     """Body-frame vectors (..., 2) expressed in the working frame."""
     if not cfg.compass:
@@ -167,11 +162,6 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
     v_max, w_max = cfg.v_max, cfg.w_max
     wrap, atan2, hypot, cos, sin = laws.wrap_angle, math.atan2, math.hypot, math.cos, math.sin
 
-    def working(sensing: Sensing, body_vectors: np.ndarray) -> np.ndarray:
-        if not compass:
-            return body_vectors
-        return body_vectors @ laws.rotation(sensing.compass).T
-
     def feedthrough(est: np.ndarray) -> np.ndarray:
         return est[0] if flocking else est[0] + k_t * est[1]
 
@@ -225,7 +215,7 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         own_velocity = np.array([v * cos(heading), v * sin(heading)])
         if leader:
             # d/dt [v_T, e_T] = [a_T, v_T - p_n']
-            ref_rates = np.stack([working(sensing, sensing.reference_rate), v_t - own_velocity])
+            ref_rates = np.stack([_working_vectors(cfg, sensing, sensing.reference_rate), v_t - own_velocity])
 
         if paper_rate:
             if leader:
@@ -258,10 +248,3 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         return StepResult(new_state, command, Estimate(me, tick + 1, next_est, own_velocity))
 
     return step
-
-
-def _estimate_feedthrough(cfg: AgentConfig, est: np.ndarray) -> np.ndarray:
-    """How the estimates enter u: flocking + v^; target + v^_T + k_T e^_T."""
-    if cfg.law == "flocking":
-        return est[0]
-    return est[0] + cfg.gains.k_t * est[1]

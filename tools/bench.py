@@ -5,10 +5,16 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
 
 - ceiling: the run's processes and lockstep message pattern with no control law
   (:mod:`tools.ceiling`);
-- real: ``zflock run`` in lockstep (:func:`tools.launcher.launch_run`); ticks/s and the
-  start-up time to proven readiness come from the run's metrics.json, each agent's peak RSS
-  (VmHWM) from the summary it prints while still alive;
-- reference: the in-process reference (:func:`tools.reference.run_reference`).
+- real: ``zflock run`` in lockstep (:func:`tools.launcher.launch_run`); ticks/s from the
+  run's metrics.json, the time from the launch to proven readiness from the world's clock
+  reading at readiness, each agent's peak RSS (VmHWM) from the summary it prints while
+  still alive;
+- reference: the in-process reference (:func:`tools.reference.run_reference`), and the
+  vectorised one (:func:`tools.vectorised.run_vectorised`).
+
+Then realtime runs (agents at ``REALTIME_HZ``) in ascending N up to the first that misses
+``REALTIME_MISSED_LIMIT`` of its deadlines, and the vectorised reference at
+``VECTORISED_N`` agents next to the per-agent one.
 
 Every process also reports the CPU its lockstep loop used (all threads, and the loop's own
 thread), so the bench shows per tick where the time goes: world, agents, Zenoh's threads.
