@@ -799,7 +799,7 @@ def bench(
     ] = None,
     no_large: Annotated[bool, typer.Option("--no-large", help="skip the large vectorised reference")] = False,
 ) -> None:
-    """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process reference."""
+    """Benchmark lockstep runs against the bare-Zenoh ceiling and the in-process references; realtime capacity."""
     console = Console(highlight=False)
     if not console.is_terminal:  # a file or a pipe: room for the whole table
         console = Console(highlight=False, width=130)
