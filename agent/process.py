@@ -24,10 +24,10 @@ import numpy as np
 
 from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, apply_change
-from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for, still_command, without_lost
-from agent.lifecycle import cpu_times
 from agent.heartbeat import Heartbeat, Liveness
-from agent.step import agent_step, initial_state, outgoing_estimate
+from agent.inbox import AgentInbox, frozen_beat, neighbour_arrays, sensing_for, still_command, without_lost
+from agent.lifecycle import RETRY_CAP_S, cpu_times
+from agent.step import create_agent_step, initial_state, outgoing_estimate
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
 
@@ -79,7 +79,9 @@ def run_agent(
     ``faults`` is the run's fault plan (default none): it decides which of the received
     messages the agent uses (:mod:`agent.inbox`); the agent still waits for exactly the
     messages it uses, so the run stays deterministic. While it waits, it sends its last two
-    estimates and its last command again every ``repeat_s``: over a lossy link (Zenoh over
+    estimates and its last command again ``repeat_s`` after sending them (or twice its usual
+    tick time, if longer), then at doubling intervals up to ``RETRY_CAP_S`` (so do the
+    handshake's HELLO and READY): over a lossy link (Zenoh over
     UDP) a lost lockstep message is repeated instead of waited for forever; receivers key
     messages by tick, so a repeat changes nothing. (Under a fault plan that delays
     estimates by D ticks a receiver may need an older one than these: combine such plans
@@ -213,18 +215,26 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         return source, kind, tick, body
 
     last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
+    # [when (monotonic s), interval]: the next repeat of ``last_sent``; the interval doubles
+    # per repeat up to RETRY_CAP_S and starts again with each tick's messages
+    repeat = [0.0, repeat_s]
 
     def receive_repeating(deadline: float):
-        """receive(), sending ``last_sent`` again every repeat_s of silence; raises
-        _Silence at ``deadline`` (monotonic s). Repeats from others do not move it."""
+        """receive(), sending ``last_sent`` again when its repeat is due; raises _Silence at
+        ``deadline`` (monotonic s). The schedule is by the clock, not by silence: others'
+        repeats must not keep an agent from repeating what they may be waiting for."""
         while True:
+            now = time.monotonic()
+            if now >= repeat[0]:
+                for send, payload in last_sent:
+                    send(payload)
+                repeat[1] = min(2.0 * repeat[1], RETRY_CAP_S)
+                repeat[0] = now + repeat[1]
             try:
-                return receive(max(0.0, min(repeat_s, deadline - time.monotonic())))
+                return receive(max(0.0, min(repeat[0], deadline) - now))
             except _Silence:
                 if time.monotonic() >= deadline:
                     raise
-                for send, payload in last_sent:
-                    send(payload)
 
     # --- readiness ------------------------------------------------------------------
     heard: set[int] = set()
@@ -232,6 +242,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
     first = None
     deadline = time.monotonic() + ready_timeout_s
     next_send = 0.0
+    retry = retry_s
     hello = codec.hello(me)
     ready = codec.ready(me, os.getpid())
     while first is None:
@@ -246,7 +257,8 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
             send_estimate(hello)
             if heard_world and len(heard) == len(neighbours):
                 send_command(ready)
-            next_send = now + retry_s
+            next_send = now + retry
+            retry = min(2.0 * retry, RETRY_CAP_S)
         try:
             msg = receive(max(0.0, next_send - now))
         except _Silence:
@@ -270,14 +282,19 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
 
     # --- lockstep -------------------------------------------------------------------
     inbox_view = AgentInbox(cfg, faults)
+    step = create_agent_step(cfg)
     report.lockstep_cpu_start = cpu_times()
     state = initial_state(cfg, first)
     estimate = outgoing_estimate(cfg, state, 0)
     command = None
     last_sent[:] = [(send_estimate, codec.estimate(estimate))]
     send_estimate(last_sent[0][1])
+    repeat[0] = time.monotonic() + repeat_s
     sensings = {0: first}  # tick -> Sensing, from the one last used on
     tick = 0
+    # A tick usually takes what the slowest process needs; a repeat sooner than twice that
+    # only costs every receiver CPU. Smoothed tick wall time, s:
+    typical_tick, tick_started = 0.0, time.monotonic()
     while True:
         use = inbox_view.at(tick)
         if absent:
@@ -297,7 +314,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         else:
             held = [estimates[j][seq] if seq is not None else None for j, seq in zip(neighbours, use.estimates)]
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
-            result = agent_step(cfg, state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+            result = step(state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
             state, estimate, command = result.state, result.estimate, result.command
         last_estimates = command.estimates
         # repeats cover the previous estimate too: a neighbour one tick behind still needs it
@@ -305,6 +322,11 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
         for send, payload in last_sent[1:]:
             send(payload)
+        now = time.monotonic()
+        typical_tick += 0.1 * ((now - tick_started) - typical_tick)
+        tick_started = now
+        repeat[1] = min(max(repeat_s, 2.0 * typical_tick), RETRY_CAP_S)
+        repeat[0] = now + repeat[1]
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq

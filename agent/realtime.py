@@ -37,7 +37,7 @@ from agent.body import Body
 from agent.config import AgentConfig
 from agent.liveness import PeerWatch
 from agent.process import AgentError
-from agent.step import agent_step, initial_state, outgoing_estimate, rejoined_state
+from agent.step import create_agent_step, initial_state, outgoing_estimate, rejoined_state
 from agent.transport import Transport
 from agent.wire import WORLD_ID, Codec, Estimate, Keys, Kind, Timing, WireError
 
@@ -277,6 +277,7 @@ def run_realtime_agent(
             if not (box.started or report.stop_reason or box.failure):
                 box.changed.wait(retry_s)
 
+    control_step = create_agent_step(cfg)
     if box.probed:
         first, _ = body.newest()
         state = initial_state(cfg, first)
@@ -327,7 +328,7 @@ def run_realtime_agent(
             t0, c0 = time.perf_counter(), time.thread_time()
             nbr_est, nbr_vel = _neighbour_arrays(cfg, received)
             keep = None if present.all() else present
-            result = agent_step(cfg, state, sensing, nbr_est, nbr_vel, observed=keep, present=keep)
+            result = control_step(state, sensing, nbr_est, nbr_vel, observed=keep, present=keep)
             compute = time.perf_counter() - t0
             step_cpu += time.thread_time() - c0
             send_estimate(codec.estimate(result.estimate))

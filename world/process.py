@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.faults import Faults, fault_ledger, run_links
-from agent.inbox import CommandInbox, applied_commands, still_command
-from agent.lifecycle import cpu_since, cpu_times
 from agent.heartbeat import Heartbeat, Liveness, Verdict, running_here, wall_of
+from agent.inbox import CommandInbox, applied_commands, still_command
+from agent.lifecycle import RETRY_CAP_S, cpu_since, cpu_times
 from agent.transport import Transport
 from agent.wire import Codec, Keys, Kind, WireError
 from world.model import WorldModel
@@ -67,8 +67,9 @@ def run_world(
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
-    While it waits for commands it sends the tick's sensing again every ``repeat_s`` to the
-    agents it has not heard, and it repeats STOP until the agents have left: over a lossy
+    While it waits for commands it sends the tick's sensing again ``repeat_s`` after
+    sending it to the agents it has not heard (then at doubling intervals up to
+    ``RETRY_CAP_S``, as the PROBE of the handshake), and it repeats STOP until the agents have left: over a lossy
     link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
     codec = Codec(run_id, scenario.n_estimates)
@@ -207,6 +208,7 @@ def run_world(
         probe = codec.probe()
         deadline = time.monotonic() + ready_timeout_s
         next_send = 0.0
+        retry = retry_s
         while len(ready) < n:
             now = time.monotonic()
             if now >= deadline:
@@ -216,7 +218,8 @@ def run_world(
                 for i in agent_ids:
                     if i not in ready:
                         send_sense[i](probe)
-                next_send = now + retry_s
+                next_send = now + retry
+                retry = min(2.0 * retry, RETRY_CAP_S)
             try:
                 msg = receive(max(0.0, next_send - now))
             except _Silence:
@@ -224,6 +227,7 @@ def run_world(
             if msg is not None and msg[0] is Kind.READY:
                 ready[msg[1]] = msg[3]
         ready_s = time.perf_counter() - start
+        ready_at = time.time()  # wall clock: a launcher can tell its own start-up to readiness
 
         # --- lockstep -------------------------------------------------------------
         loop_start = time.perf_counter()
@@ -253,6 +257,10 @@ def run_world(
                 if msg is not None and msg[0] is Kind.FAULT_ACK and msg[2] == from_tick:
                     acked.add(msg[1])
 
+        def waiting_for(tick: int) -> int:
+            """How many agents still in the run have not sent their command of ``tick``."""
+            return sum(tick not in commands[i - 1] for i in agent_ids if i not in lost)
+
         for tick in range(scenario.ticks):
             for request in live.due(tick):
                 reply, change = live.decide(request, tick)
@@ -263,26 +271,36 @@ def run_world(
             for i, payload in sent.items():
                 send_sense[i](payload)
             silent_until = time.monotonic() + silence_timeout_s
-            while not all(tick in commands[i - 1] for i in agent_ids if i not in lost):
+            waiting = waiting_for(tick)
+            repeat_after = repeat_s
+            next_repeat = time.monotonic() + repeat_after  # by the clock: traffic must not defer it
+            while waiting:
+                now = time.monotonic()
+                if now >= next_repeat:
+                    for i in agent_ids:
+                        if tick not in commands[i - 1] and i not in lost:
+                            for payload in announcements:
+                                send_sense[i](payload)
+                            send_sense[i](sent[i])
+                    repeat_after = min(2.0 * repeat_after, RETRY_CAP_S)
+                    next_repeat = now + repeat_after
                 try:
-                    msg = receive(max(0.0, min(repeat_s, silent_until - time.monotonic())))
+                    msg = receive(max(0.0, min(next_repeat, silent_until) - now))
                 except _Lost as exc:
                     go_on_without(exc.verdict, tick)
+                    waiting = waiting_for(tick)
                     continue
                 except _Silence:
-                    missing = [i for i in agent_ids if tick not in commands[i - 1] and i not in lost]
                     if time.monotonic() >= silent_until:
+                        missing = [i for i in agent_ids if tick not in commands[i - 1] and i not in lost]
                         raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
-                    for i in missing:
-                        for payload in announcements:
-                            send_sense[i](payload)
-                        send_sense[i](sent[i])
                     continue
                 if msg is None:
                     continue
                 kind, sender, msg_tick, body = msg
-                if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1]:
+                if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1] and sender not in lost:
                     commands[sender - 1][tick] = body
+                    waiting -= 1
                     silent_until = time.monotonic() + silence_timeout_s
                 elif kind is Kind.COMMAND:
                     repeated += 1  # agents repeat their last command while they wait
@@ -329,6 +347,7 @@ def run_world(
         "clock": scenario.clock,
         "run_id": run_id,
         "ready_s": ready_s,
+        "ready_at_unix_s": ready_at,
         "loop_wall_s": loop_s,
         "ticks_per_s": scenario.ticks / loop_s,
         "loop_cpu_s": loop_cpu,
