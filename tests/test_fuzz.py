@@ -2,6 +2,7 @@
 that receives 10^5 malformed payloads on every key counts each one and is unchanged."""
 
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -9,7 +10,7 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.transport import ZenohTransport, zenoh_config
+from agent.transport import zenoh_config
 from agent.wire import WIRE_VERSION, Codec, Keys, Kind, Sensing, WireError
 from tests.conftest import shortened
 from tools.launcher import free_port, launch_run
@@ -78,7 +79,10 @@ def test_fuzzing_a_running_run_changes_nothing_and_is_counted(paper, tmp_path):
     sent = {"messages": 0, "deliveries": 0}
     result = {}
 
+    last_tick = [0]
+
     def on_status(status):
+        last_tick[0] = status["tick"]
         started.set()
 
     source = tmp_path / "s.toml"
@@ -88,19 +92,31 @@ def test_fuzzing_a_running_run_changes_nothing_and_is_counted(paper, tmp_path):
     )
     runner.start()
     try:
-        with zenoh.open(zenoh_config("peer", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session, ZenohTransport(session) as tr:
+        with zenoh.open(zenoh_config("peer", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
             assert started.wait(60), "the run did not start"
-            pubs = [(tr.publisher(key), receivers) for key, receivers in targets]
+            pubs = [(session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK), receivers)
+                    for key, receivers in targets]
+            # A put before its route exists is lost: flood only once this peer has a link to
+            # the world and to every agent and each key has a subscriber on the far side.
+            deadline = time.monotonic() + 30
+            while not (len(list(session.info.peers_zid())) >= scenario.n + 1
+                       and all(pub.matching_status.matching for pub, _ in pubs)):
+                assert time.monotonic() < deadline, "no route to every receiver"
+                time.sleep(0.01)
             for n, payload in enumerate(payloads):
-                put, receivers = pubs[n % len(pubs)]
-                put(payload)
+                pub, receivers = pubs[n % len(pubs)]
+                pub.put(payload)
                 sent["messages"] += 1
                 sent["deliveries"] += receivers
+            flood_ended_at = last_tick[0]
+            for pub, _ in pubs:
+                pub.undeclare()
     finally:
         runner.join(120)
     run = result["run"]
     assert run.ok, run.failure
-    assert run.metrics["ticks"] == scenario.ticks, "the flood outlasted the run; lengthen it"
+    # every payload must have reached running receivers: the flood ended well before the run
+    assert flood_ended_at < 0.9 * scenario.ticks, "the flood outlasted the run; lengthen it"
     total = run.metrics["rejected_messages"]["total"]
     assert sum(total.values()) == sent["deliveries"]
     assert {"undecodable", "oversized", "version", "run id", "kind"} <= set(total)

@@ -143,18 +143,23 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
 
     scenario, _ = lattice_scenario(5, ticks=40)
     scenario = _replace(scenario, liveness=LivenessPolicy("abort", 0.3))
-    real_step = agent_process.agent_step
+    real_create = agent_process.create_agent_step
     busy = []
 
-    def slow_step(cfg, state, sensing, *args, **kwargs):
-        if cfg.agent_id == 2 and sensing.tick == 20:
-            end = time.monotonic() + 0.6
-            while time.monotonic() < end:  # holds the CPU (and the GIL, in turns)
-                pass
-            busy.append(sensing.tick)
-        return real_step(cfg, state, sensing, *args, **kwargs)
+    def create_slow_step(cfg):
+        real_step = real_create(cfg)
 
-    monkeypatch.setattr(agent_process, "agent_step", slow_step)
+        def slow_step(state, sensing, *args, **kwargs):
+            if cfg.agent_id == 2 and sensing.tick == 20:
+                end = time.monotonic() + 0.6
+                while time.monotonic() < end:  # holds the CPU (and the GIL, in turns)
+                    pass
+                busy.append(sensing.tick)
+            return real_step(state, sensing, *args, **kwargs)
+
+        return slow_step
+
+    monkeypatch.setattr(agent_process, "create_agent_step", create_slow_step)
     # every agent is this very process: judge by heartbeats alone
     monkeypatch.setattr(world_process, "running_here", lambda pid: False)
     bus, run_id, errors = MemoryBus(), "rbusy", []
