@@ -48,6 +48,8 @@ class TickInputs:
     observed : (m,) bool or None
         Neighbours in the observer sum; None means all of them.
     frozen : bool
+    present : (m,) bool or None
+        Neighbours in the formation sums; None means all of them (lost ones are not).
     """
 
     sense: int
@@ -55,6 +57,7 @@ class TickInputs:
     ages: np.ndarray
     observed: np.ndarray | None
     frozen: bool
+    present: np.ndarray | None = None
 
 
 class AgentInbox:
@@ -145,16 +148,17 @@ def without_lost(use: TickInputs, neighbours: tuple[int, ...], absent: dict[int,
 
     A neighbour absent from tick L (``absent[j] = L``, announced by the world) last counted
     with its step L - 1, whose estimate is that of tick L: it is left out of the observer
-    sum, and its velocity counts as zero (the world holds it still), from tick L + 1 on."""
+    sum and of the formation sums (as in realtime runs) from tick L + 1 on."""
     gone = [k for k, j in enumerate(neighbours) if absent.get(j, tick) < tick]
     if not gone:
         return use
     seqs = list(use.estimates)
     observed = np.ones(len(neighbours), dtype=bool) if use.observed is None else use.observed.copy()
+    present = np.ones(len(neighbours), dtype=bool)
     ages = use.ages.copy()
     for k in gone:
         seqs[k] = None
-        observed[k] = False
+        observed[k] = present[k] = False
         ages[k] = -1
-    return replace(use, estimates=tuple(seqs), ages=ages, observed=observed)
+    return replace(use, estimates=tuple(seqs), ages=ages, observed=observed, present=present)
 

@@ -314,7 +314,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         else:
             held = [estimates[j][seq] if seq is not None else None for j, seq in zip(neighbours, use.estimates)]
             sensing = sensing_for(sensings[use.sense], tick, cfg.dt)
-            result = step(state, sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+            result = step(state, sensing, *neighbour_arrays(cfg, held), observed=use.observed, present=use.present)
             state, estimate, command = result.state, result.estimate, result.command
         last_estimates = command.estimates
         # repeats cover the previous estimate too: a neighbour one tick behind still needs it

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from agent.heartbeat import SLOW_FACTOR, Heartbeat, Liveness, running_here
+from agent.inbox import TickInputs, without_lost
 from tests.conftest import project_processes, shortened
 from tests.test_launcher import EXACT
 from tools.launcher import launch_run
@@ -185,6 +186,16 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
             t.join(timeout=10.0)
     assert busy == [20] and not errors
     assert metrics["status"] == "ok" and metrics["lost_agents"] == []
+
+
+def test_a_lost_neighbour_leaves_every_sum_from_the_tick_after_its_loss():
+    use = TickInputs(10, (10, 10, 10), np.zeros(3, dtype=int), None, False)
+    assert without_lost(use, (1, 2, 3), {2: 10}, 10) is use  # its estimate of tick L still counts
+    after = without_lost(use, (1, 2, 3), {2: 10}, 11)
+    assert after.estimates == (10, None, 10)
+    np.testing.assert_array_equal(after.observed, [True, False, True])
+    np.testing.assert_array_equal(after.present, [True, False, True])
+    np.testing.assert_array_equal(after.ages, [0, -1, 0])
 
 
 # --- real processes ------------------------------------------------------------------

@@ -84,7 +84,8 @@ def run_reference(
                 else:
                     held = [None if seq is None else sent[j - 1][seq] for j, seq in zip(cfg.neighbours, use.estimates)]
                     sensing = sensing_for(sensed[i][use.sense], tick, scenario.dt)
-                    result = steps[i](states[i], sensing, *neighbour_arrays(cfg, held), observed=use.observed)
+                    result = steps[i](states[i], sensing, *neighbour_arrays(cfg, held), observed=use.observed,
+                                         present=use.present)
                     states[i], estimate, command = result.state, result.estimate, result.command
                     last_command[i] = command
                 sent[i][tick + 1] = estimate
