@@ -564,6 +564,20 @@ class LinkFates:
             self._resolved.append((seq, Fate(delays, "" if delays else entry["cause"], copies)))
 
 
+HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edges, ms
+
+
+def delay_histogram(sorted_delays: list[float]) -> dict[str, int]:
+    """Counts of wall-clock delays (s, ascending) per bin of ``HIST_MS`` (empty bins left
+    out): ``{"<1ms": 3, "<20ms": 7, ">=1000ms": 1}``."""
+    hist, edges = {}, (0.0, *HIST_MS, math.inf)
+    for lo, hi in zip(edges, edges[1:]):
+        count = sum(lo <= d * 1e3 < hi for d in sorted_delays)
+        if count:
+            hist[f"<{hi:g}ms" if hi != math.inf else f">={lo:g}ms"] = count
+    return hist
+
+
 # --------------------------------------------------------------------------------------
 # Lockstep: ticks, live changes, links
 

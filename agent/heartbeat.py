@@ -89,7 +89,9 @@ class Liveness:
     """Heartbeats and token changes of a set of peers, and the verdicts they call for.
 
     ``beat`` may be called from any thread (one assignment per call). Peers are judged
-    only once they have beaten or shown a token."""
+    only once they have beaten or shown a token, and frozen only after
+    :meth:`judge_freezes` (a run that starts N processes on a few cores starves some of
+    them for longer than any sound deadline; readiness has its own timeout)."""
 
     def __init__(
         self,
@@ -105,6 +107,14 @@ class Liveness:
         self._beats: dict[int, float] = {}
         self._dropped: dict[int, float] = {}
         self._looked = None
+        self._freezes = False
+
+    def judge_freezes(self, now: float) -> None:
+        """From ``now`` on, silence longer than ``frozen_after_s`` is a freeze."""
+        self._freezes = True
+        self._looked = now
+        for peer in self._beats:
+            self._beats[peer] = now
 
     def beat(self, peer: int, now: float) -> None:
         self._beats[peer] = now
@@ -131,7 +141,7 @@ class Liveness:
             last = self._beats.get(peer, dropped)
             if now - last >= self.gone_after_s:
                 return Verdict(peer, "gone", now, last, dropped)
-        beats = list(self._beats.items())
+        beats = list(self._beats.items()) if self._freezes else []
         for peer, last in beats:
             silent = now - last
             if silent >= self.frozen_after_s and self._others_heard(peer, beats, now):
@@ -146,7 +156,8 @@ class Liveness:
     def wait_limit(self, timeout: float, now: float) -> float:
         """``timeout`` shortened so that the next possible verdict is looked for in time."""
         due = [self._beats.get(p, t) + self.gone_after_s for p, t in self._dropped.items()]
-        due += [t + self.frozen_after_s for t in self._beats.values()]
+        if self._freezes:
+            due += [t + self.frozen_after_s for t in self._beats.values()]
         due = [d for d in due if d > now]  # those past were looked at (not corroborated)
         if not due:
             return timeout

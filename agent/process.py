@@ -281,6 +281,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
             send_command(ready)
 
     # --- lockstep -------------------------------------------------------------------
+    liveness.judge_freezes(time.monotonic())
     inbox_view = AgentInbox(cfg, faults)
     step = create_agent_step(cfg)
     report.lockstep_cpu_start = cpu_times()

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import math
 import sys
 import threading
 import time
@@ -42,12 +41,13 @@ import traceback
 from collections import Counter, deque
 from typing import Callable
 
-from agent.faults import NO_FAULTS, WORLD, FaultPlan, FaultPlanError, LinkFates, parse_fault_text, plan_to_toml
+from agent.faults import (
+    NO_FAULTS, WORLD, FaultPlan, FaultPlanError, LinkFates, delay_histogram, parse_fault_text, plan_to_toml,
+)
 from agent.transport import Callback, LivelinessCallback, Transport
 from agent.wire import WORLD_ID, Codec, Keys, Kind, WireError
 
 DATA_KIND = {"sense": Kind.SENSE, "est": Kind.ESTIMATE, "cmd": Kind.COMMAND}
-HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edges, ms
 DELAY_SAMPLES = 100_000  # first-copy delays kept per link for the quantiles
 CHANGE_REPEAT_S = 0.02  # a change goes to the agents again until each acknowledged it
 CHANGE_ACK_TIMEOUT_S = 5.0
@@ -128,11 +128,6 @@ class LinkRecord:
 
     def row(self) -> dict:
         delays = sorted(self.delays)
-        hist, edges = {}, (0.0, *HIST_MS, math.inf)
-        for lo, hi in zip(edges, edges[1:]):
-            count = sum(lo <= d * 1e3 < hi for d in delays)
-            if count:
-                hist[f"<{hi:g}ms" if hi != math.inf else f">={lo:g}ms"] = count
         judged = self.delivered + sum(self.dropped.values())
         return {
             "channel": self.channel, "from": self.src, "to": self.dst,
@@ -143,7 +138,7 @@ class LinkRecord:
             "mean_delay_s": self.delay_sum / self.delivered if self.delivered else None,
             "p95_delay_s": delays[min(len(delays) - 1, int(0.95 * len(delays)))] if delays else None,
             "max_delay_s": delays[-1] if delays else None,
-            "delay_ms": hist,
+            "delay_ms": delay_histogram(delays),
         }
 
 

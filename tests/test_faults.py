@@ -11,6 +11,7 @@ from agent.faults import (
     FaultPlanError,
     HoldLast,
     LinkFates,
+    delay_histogram,
     fault_ledger,
     late_ticks,
     parse_fault_table,
@@ -249,6 +250,12 @@ def test_a_process_without_a_plan_takes_the_run_seed_from_the_first_change():
     assert learned.seed == 7
     with pytest.raises(ValueError, match="the change's seed 8 is not the run's seed 7"):
         learned.change(300, half.with_run_seed(8))
+
+
+def test_delay_histogram_bins_in_milliseconds():
+    delays = sorted([0.0004, 0.0009, 0.003, 0.015, 0.015, 0.2, 1.5])
+    assert delay_histogram(delays) == {"<1ms": 2, "<5ms": 1, "<20ms": 2, "<500ms": 1, ">=1000ms": 1}
+    assert delay_histogram([]) == {}
 
 
 def test_ledger_counts_everything():

@@ -47,6 +47,7 @@ def test_a_dropped_token_and_a_silent_heartbeat_is_gone():
 
 def test_a_silent_heartbeat_with_the_token_still_there_is_frozen():
     live = Liveness(frozen_after_s=0.3, corroborate=True)
+    live.judge_freezes(0.0)
     for t in np.arange(0.0, 0.11, 0.01):
         live.beat(2, t)
         assert live.verdict(t) is None
@@ -60,6 +61,7 @@ def test_a_silent_heartbeat_with_the_token_still_there_is_frozen():
 
 def test_all_peers_silent_at_once_is_no_freeze_when_corroborating():
     live = Liveness(frozen_after_s=0.3, corroborate=True)
+    live.judge_freezes(0.0)
     live.beat(2, 0.0)
     live.beat(4, 0.0)
     for t in (0.1, 0.2, 0.3, 0.4, 0.5):
@@ -73,11 +75,26 @@ def test_its_own_stall_is_not_taken_for_the_peers():
     """A receiver that could not look for a while (stopped or starved itself) restarts the
     peers' clocks instead of declaring them frozen."""
     live = Liveness(frozen_after_s=0.3)
+    live.judge_freezes(0.0)
     live.beat(2, 0.0)
     assert live.verdict(0.01) is None
     assert live.verdict(5.0) is None  # nothing looked for 5 s
     assert live.verdict(5.1) is None and live.verdict(5.2) is None and live.verdict(5.29) is None
     assert live.verdict(5.31).how == "frozen"
+
+
+def test_silence_is_no_freeze_before_the_run_ticks():
+    """While N processes start on a few cores, silence is starvation: only a death counts."""
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live.beat(2, 0.0)
+    live.beat(3, 0.0)
+    assert live.verdict(2.0) is None and live.wait_limit(1.0, 2.0) == 1.0
+    live.token(3, False, 2.0)
+    assert live.verdict(2.05).how == "gone"
+    live.forget(3)
+    live.judge_freezes(2.1)  # the run ticks: clocks restart
+    assert live.verdict(2.2) is None and live.verdict(2.3) is None and live.verdict(2.39) is None
+    assert live.verdict(2.41).how == "frozen"
 
 
 def test_peers_are_judged_only_once_heard():
@@ -92,6 +109,7 @@ def test_peers_are_judged_only_once_heard():
 def test_a_peer_vouched_for_as_running_is_frozen_only_much_later():
     running = {2: True}
     live = Liveness(frozen_after_s=0.3, corroborate=True, vouch=lambda peer: running[peer])
+    live.judge_freezes(0.0)
     live.beat(2, 0.0)
     t = 0.0
     while t < 0.3 * SLOW_FACTOR - 0.1:

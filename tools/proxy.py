@@ -46,12 +46,12 @@ from agent.faults import (
     Ramp,
     Rate,
     Uniform,
+    delay_histogram,
 )
 
 PROXY_CHANNEL = "net"
 DIRECTIONS = ("up", "down")
 MAX_DATAGRAM = 65535
-HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edges, ms
 SAMPLES = 100_000  # delays kept for quantiles and the histogram: a long-running proxy stays small
 
 
@@ -169,11 +169,6 @@ class DirectionStats:
 
     def to_dict(self) -> dict:
         planned = sorted(self.planned)
-        hist, edges = {}, (0.0, *HIST_MS, math.inf)
-        for lo, hi in zip(edges, edges[1:]):
-            count = sum(lo <= d * 1e3 < hi for d in planned)
-            if count:
-                hist[f"<{hi:g}ms" if hi != math.inf else f">={lo:g}ms"] = count
         q = lambda f: planned[min(len(planned) - 1, int(f * len(planned)))] if planned else None  # noqa: E731
         return {
             "packets": self.packets,
@@ -188,7 +183,7 @@ class DirectionStats:
             "p50_delay_s": q(0.5),
             "p99_delay_s": q(0.99),
             "max_delay_s": planned[-1] if planned else None,
-            "delay_histogram": hist,
+            "delay_histogram": delay_histogram(planned),
             "max_late_s": self.max_late,
             "quantiles_of_last": len(planned),
         }

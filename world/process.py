@@ -261,6 +261,7 @@ def run_world(
             """How many agents still in the run have not sent their command of ``tick``."""
             return sum(tick not in commands[i - 1] for i in agent_ids if i not in lost)
 
+        liveness.judge_freezes(time.monotonic())
         for tick in range(scenario.ticks):
             for request in live.due(tick):
                 reply, change = live.decide(request, tick)
