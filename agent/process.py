@@ -106,26 +106,26 @@ def run_agent(
     transport.watch_tokens(keys.alive_world(), lambda key, alive: inbox.put((WORLD_TOKEN, key, alive)))
     liveness = Liveness(world_frozen_s)
 
+    world_beat = codec.heartbeat(WORLD_ID)  # constant: compared, not decoded
+
     def on_world_beat(key: str, payload: bytes) -> None:
-        try:
-            kind, sender, _, _ = codec.decode(payload)
-        except WireError:
-            return
-        if kind is Kind.HEARTBEAT and sender == WORLD_ID:
+        if payload == world_beat:
             liveness.beat(WORLD_ID, time.monotonic())
 
     transport.subscribe(keys.world_beat(), on_world_beat)
     send_estimate = transport.publisher(keys.estimate(me))
-    send_command = transport.publisher(keys.command(me))
     send_beat = transport.publisher(keys.agent_beat(me))
     beat = codec.heartbeat(me)
-    with Heartbeat(lambda: send_beat(beat)):
+    heartbeat = Heartbeat(lambda: send_beat(beat))
+    # the world is the only one that judges this agent, and it hears every command
+    send_command = heartbeat.counting(transport.publisher(keys.command(me)))
+    with heartbeat:
         transport.declare_token(keys.alive_agent(me))
-        return _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, faults,
+        return _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, send_command, faults,
                          retry_s, ready_timeout_s, silence_timeout_s, repeat_s)
 
 
-def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, faults,
+def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, send_command, faults,
               retry_s, ready_timeout_s, silence_timeout_s, repeat_s) -> AgentReport:
     """Readiness and the lockstep loop of :func:`run_agent`, its heartbeat running."""
     me = cfg.agent_id
@@ -186,6 +186,8 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         if sender != expected_sender:
             report.rejected["sender"] += 1
             return None
+        if source == SENSE:
+            liveness.beat(WORLD_ID, time.monotonic())  # the world's data are beats too
         if source != SENSE and source in absent:
             return None  # a lost neighbour come back: it is out of the run
         if kind is Kind.AGENT_LOST:
@@ -323,6 +325,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
         for send, payload in last_sent[1:]:
             send(payload)
+        heartbeat.rest()  # the world has its command: nobody waits for this agent now
         now = time.monotonic()
         typical_tick += 0.1 * ((now - tick_started) - typical_tick)
         tick_started = now
@@ -346,4 +349,5 @@ def _lockstep(cfg, codec, report, inbox, liveness, send_estimate, send_command, 
             _, kind, msg_tick, body = msg
             if kind is Kind.SENSE and msg_tick > tick:
                 sensings[msg_tick] = body
+        heartbeat.wake()  # the world waits for its next command
         tick += 1

@@ -13,17 +13,17 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.heartbeat import SLOW_FACTOR, Heartbeat, Liveness, running_here
+from agent.heartbeat import GONE_AFTER_S, SLOW_FACTOR, Heartbeat, Liveness, running_here
 from agent.inbox import TickInputs, without_lost
 from tests.conftest import project_processes, shortened
 from tests.test_launcher import EXACT
 from tools.launcher import launch_run
 from tools.reference import run_reference
-from world.scenario import LivenessPolicy, load_scenario, scenario_to_toml
+from world.scenario import LivenessPolicy, scenario_to_toml
 
 
 def test_a_dropped_token_with_heartbeats_going_on_is_not_a_death():
-    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03, check_every_s=0.0)
     live.beat(3, 10.0)
     live.token(3, False, 10.001)
     assert live.verdict(10.02) is None
@@ -35,7 +35,7 @@ def test_a_dropped_token_with_heartbeats_going_on_is_not_a_death():
 
 
 def test_a_dropped_token_and_a_silent_heartbeat_is_gone():
-    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03, check_every_s=0.0)
     live.beat(3, 10.0)
     live.token(3, False, 10.002)
     assert live.wait_limit(1.0, 10.002) == pytest.approx(0.028, abs=1e-3)
@@ -46,7 +46,7 @@ def test_a_dropped_token_and_a_silent_heartbeat_is_gone():
 
 
 def test_a_silent_heartbeat_with_the_token_still_there_is_frozen():
-    live = Liveness(frozen_after_s=0.3, corroborate=True)
+    live = Liveness(frozen_after_s=0.3, corroborate=True, check_every_s=0.0)
     live.judge_freezes(0.0)
     for t in np.arange(0.0, 0.11, 0.01):
         live.beat(2, t)
@@ -60,7 +60,7 @@ def test_a_silent_heartbeat_with_the_token_still_there_is_frozen():
 
 
 def test_all_peers_silent_at_once_is_no_freeze_when_corroborating():
-    live = Liveness(frozen_after_s=0.3, corroborate=True)
+    live = Liveness(frozen_after_s=0.3, corroborate=True, check_every_s=0.0)
     live.judge_freezes(0.0)
     live.beat(2, 0.0)
     live.beat(4, 0.0)
@@ -74,7 +74,7 @@ def test_all_peers_silent_at_once_is_no_freeze_when_corroborating():
 def test_its_own_stall_is_not_taken_for_the_peers():
     """A receiver that could not look for a while (stopped or starved itself) restarts the
     peers' clocks instead of declaring them frozen."""
-    live = Liveness(frozen_after_s=0.3)
+    live = Liveness(frozen_after_s=0.3, check_every_s=0.0)
     live.judge_freezes(0.0)
     live.beat(2, 0.0)
     assert live.verdict(0.01) is None
@@ -85,7 +85,7 @@ def test_its_own_stall_is_not_taken_for_the_peers():
 
 def test_silence_is_no_freeze_before_the_run_ticks():
     """While N processes start on a few cores, silence is starvation: only a death counts."""
-    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03)
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03, check_every_s=0.0)
     live.beat(2, 0.0)
     live.beat(3, 0.0)
     assert live.verdict(2.0) is None and live.wait_limit(1.0, 2.0) == 1.0
@@ -97,18 +97,36 @@ def test_silence_is_no_freeze_before_the_run_ticks():
     assert live.verdict(2.41).how == "frozen"
 
 
+def test_a_full_look_comes_at_most_every_check_interval_but_a_dropped_token_at_once():
+    live = Liveness(frozen_after_s=0.3, gone_after_s=0.03, check_every_s=0.005)
+    live.beat(2, 0.0)
+    live.beat(3, 0.0)
+    live.judge_freezes(0.0)
+    assert live.verdict(0.1) is None
+    assert live.wait_limit(1.0, 0.1) == pytest.approx(0.2001)  # both freezes fall due at 0.3
+    live.beat(3, 0.2)
+    assert live.verdict(0.2) is None and live.verdict(0.298) is None
+    assert live.wait_limit(1.0, 0.298) == pytest.approx(0.0051)  # the next look, at 0.303
+    assert live.verdict(0.3001) is None  # 2 is frozen by now, but it is too soon to look
+    assert live.verdict(0.303).peer == 2
+    live.forget(2)
+    live.token(3, False, 0.31)  # a dropped token is looked at at once
+    assert live.wait_limit(1.0, 0.31) == pytest.approx(0.0001)
+    assert live.verdict(0.31).how == "gone"
+
+
 def test_peers_are_judged_only_once_heard():
-    live = Liveness(frozen_after_s=0.3)
+    live = Liveness(frozen_after_s=0.3, check_every_s=0.0)
     assert live.verdict(100.0) is None and live.wait_limit(2.0, 100.0) == 2.0
     live.token(4, True, 100.0)
     assert live.verdict(200.0) is None  # a token alone starts no freeze clock
     live.token(4, False, 200.0)
-    assert live.verdict(200.031).how == "gone"
+    assert live.verdict(200.0 + GONE_AFTER_S + 0.001).how == "gone"
 
 
 def test_a_peer_vouched_for_as_running_is_frozen_only_much_later():
     running = {2: True}
-    live = Liveness(frozen_after_s=0.3, corroborate=True, vouch=lambda peer: running[peer])
+    live = Liveness(frozen_after_s=0.3, corroborate=True, vouch=lambda peer: running[peer], check_every_s=0.0)
     live.judge_freezes(0.0)
     live.beat(2, 0.0)
     t = 0.0
@@ -149,6 +167,23 @@ def test_the_heartbeat_thread_beats_until_stopped():
     count = len(beats)
     time.sleep(0.02)
     assert len(beats) == count
+
+
+def test_the_heartbeat_keeps_quiet_while_data_go_out():
+    beats = []
+    heartbeat = Heartbeat(lambda: beats.append(time.monotonic()), period_s=0.1)
+    send = heartbeat.counting(lambda payload: None)
+    with heartbeat:
+        deadline = time.monotonic() + 10
+        while not beats:  # nothing sent yet: it beats at once
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        first = len(beats)
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            send(b"data")  # a receiver takes these as beats
+            time.sleep(0.002)
+        assert len(beats) == first
 
 
 def test_a_busy_agent_is_not_frozen(monkeypatch):

@@ -5,12 +5,11 @@ import os
 import signal
 
 import numpy as np
-import pytest
 
 from tests.conftest import project_processes, shortened
 from tools.launcher import _ephemeral_start, free_port, launch_run
 from tools.reference import run_reference
-from world.scenario import load_scenario, parse_scenario, scenario_to_toml
+from world.scenario import parse_scenario, scenario_to_toml
 
 EXACT = ("poses", "inputs", "heading_errors", "estimates", "distance_errors", "observer_errors")
 
@@ -42,7 +41,7 @@ def test_free_port_is_bindable_and_below_the_ephemeral_range():
 
 
 def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):
-    dist = run_both(paper, tmp_path, source="paper-flocking")
+    run_both(paper, tmp_path, source="paper-flocking")
     assert_same_series(tmp_path / "dist", tmp_path / "ref")
     m = json.loads((tmp_path / "dist" / "metrics.json").read_text())
     assert m["ticks"] == paper.ticks and m["status"] == "ok"
@@ -162,7 +161,6 @@ def test_two_concurrent_runs_do_not_hear_each_other(paper, tmp_path):
 
 def test_sigterm_to_the_launcher_leaves_nothing(tmp_path):
     import subprocess
-    import sys
     import time
 
     from tests.conftest import children_of

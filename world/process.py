@@ -95,13 +95,12 @@ def run_world(
                         vouch=lambda agent: running_here(ready.get(agent)))
     lost: dict[int, int] = {}  # agent -> the first tick it is absent from (policy "continue")
 
+    # a heartbeat is one constant message per agent: compared, not decoded (it is frequent)
+    beats = {keys.agent_beat(i): (i, codec.heartbeat(i)) for i in agent_ids}
+
     def on_beat(key: str, payload: bytes) -> None:
-        agent = int(key.rsplit("/", 1)[1])
-        try:
-            kind, sender, _, _ = codec.decode(payload)
-        except WireError:
-            return
-        if kind is Kind.HEARTBEAT and sender == agent and agent not in lost:
+        agent, expected = beats.get(key, (None, None))
+        if payload == expected and agent not in lost:
             liveness.beat(agent, time.monotonic())
 
     transport.subscribe(keys.agent_beats(), on_beat)
@@ -160,6 +159,7 @@ def run_world(
             return None
         if sender in lost:
             return None
+        liveness.beat(sender, time.monotonic())  # its data are beats too (it beats only when quiet)
         return kind, sender, tick, body
 
     def record_loss(verdict: Verdict, tick: int) -> str:
@@ -271,6 +271,10 @@ def run_world(
             sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick)) if i not in lost}
             for i, payload in sent.items():
                 send_sense[i](payload)
+            heartbeat.mark()  # every agent still in the run was just sent its sensing
+            now = time.monotonic()
+            for i in sent:
+                liveness.expect(i, now)
             silent_until = time.monotonic() + silence_timeout_s
             waiting = waiting_for(tick)
             repeat_after = repeat_s
@@ -301,6 +305,7 @@ def run_world(
                 kind, sender, msg_tick, body = msg
                 if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1] and sender not in lost:
                     commands[sender - 1][tick] = body
+                    liveness.rest(sender)
                     waiting -= 1
                     silent_until = time.monotonic() + silence_timeout_s
                 elif kind is Kind.COMMAND:
