@@ -34,7 +34,7 @@ from typing import Callable
 HEARTBEAT_S = 0.02
 RESTING_BEAT_S = 0.2  # a lockstep agent that owes the world nothing beats this seldom
 WAKE_SEEN_S = 0.1  # a resting heartbeat thread sees a wake within this (well inside any freeze deadline)
-GONE_AFTER_S = 0.045  # token dropped and two heartbeats missed
+GONE_AFTER_S = 0.03  # token dropped and nothing heard for one and a half heartbeat periods
 SLOW_FACTOR = 10.0  # a peer known to be running is frozen only after this many deadlines
 CHECK_EVERY_S = 0.005  # a full look at every peer at most this often (a receiver of N peers looks per message)
 

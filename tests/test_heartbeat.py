@@ -296,6 +296,8 @@ def test_continue_without_a_killed_and_a_frozen_agent(paper, tmp_path):
     assert lost[5]["how"] == "frozen" and lost[5]["silent_before_detection_s"] >= 0.4
     ticks = {i: loss["tick"] for i, loss in lost.items()}
     assert 50 < ticks[3] < ticks[5]
+    print(f"world found agent 3 gone {1e3 * (lost[3]['detected_unix_s'] - sent[3]):.0f} ms after kill -9 "
+          f"and agent 5 frozen {lost[5]['detected_unix_s'] - sent[5]:.2f} s after SIGSTOP")
 
     run_dir = tmp_path / "run"
     for i, summary in _summaries(run_dir, (1, 2, 4)).items():
@@ -360,6 +362,8 @@ def test_a_killed_world_is_noticed_by_its_agents_and_the_log_keeps_all_but_the_l
     for p in agents:  # each noticed by itself, stopped its robot and ended
         assert p["exit_code"] == 1, p
         assert "the world is lost at tick" in p["last_error"] and "commanded (v, w) = (0, 0)" in p["last_error"]
+    print("agents found the world gone after", [p["last_error"].split("no heartbeat for ")[-1].split(")")[0]
+                                                for p in agents], "of silence")
     assert project_processes() == []
     # every tick recorded more than a second before the kill is in the raw log
     with open(tmp_path / "run" / "log.msgpack", "rb") as f:

@@ -49,7 +49,7 @@ class RealtimeRates:
 
 
 AGENT_LOSS_POLICIES = ("abort", "continue")
-MIN_FROZEN_AFTER_S = 0.05  # five heartbeats (agent/heartbeat.py)
+MIN_FROZEN_AFTER_S = 0.05  # over two heartbeat periods (agent/heartbeat.py HEARTBEAT_S)
 
 
 @dataclass(frozen=True)
