@@ -27,7 +27,14 @@ def plot_realtime(run: Run, path: Path) -> Path:
         ax_p = fig.add_subplot(3, 1, 1)
         ax_w = fig.add_subplot(3, 1, 2, sharex=ax_p)
         ax_a = fig.add_subplot(3, 1, 3)
-        bins = None
+        ages_of = {}
+        for i in range(1, run.n + 1):
+            used = timing[f"agent{i}_sensing_tick"] >= 0
+            ages_of[i] = 1e3 * timing[f"agent{i}_neighbour_age_s"][used].ravel()
+        every = np.concatenate(list(ages_of.values()))
+        step = 1e3 * world_dt
+        # one bin per world tick, centred on the tick, over every agent's ages
+        bins = np.arange(every.min() - step / 2, max(every.max(), 0) + step, step) if every.size else None
         for i in range(1, run.n + 1):
             period = timing[f"agent{i}_period_s"]
             t = np.cumsum(period)  # wall time since the agent's first step, s
@@ -35,13 +42,8 @@ def plot_realtime(run: Run, path: Path) -> Path:
             ax_p.plot(t[1:], 1e3 * period[1:], color=c, lw=0.6, label=run.agent_label(i))
             late = timing[f"agent{i}_late_s"] > control_dt
             ax_p.plot(t[late], 1e3 * period[late], "x", color=c, ms=4)
-            used = timing[f"agent{i}_sensing_tick"] >= 0
-            ages = 1e3 * timing[f"agent{i}_neighbour_age_s"][used].ravel()
-            if ages.size:
-                if bins is None:  # one bin per world tick, centred on the tick
-                    step = 1e3 * world_dt
-                    bins = np.arange(ages.min() - step / 2, max(ages.max(), 0) + step, step)
-                ax_a.hist(ages, bins=bins, histtype="step", color=c, density=True)
+            if ages_of[i].size:
+                ax_a.hist(ages_of[i], bins=bins, histtype="step", color=c, density=True)
         ax_p.axhline(1e3 * control_dt, color="k", ls="--", lw=0.7, label="nominal")
         ax_p.set_ylabel("agent period [ms]")
         ax_p.set_title(f"{run.title}: realtime loops ({rt['control_hz']:g} Hz agents, x = missed deadline)")
