@@ -26,6 +26,8 @@ import tomllib
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable
+
 import numpy as np
 
 CHANNELS = ("est", "sense", "cmd")
@@ -803,6 +805,25 @@ def _histogram(counts: dict[int, int], never: int) -> dict[str, int]:
 # Reading and writing
 
 
+def checked_number(value: object, fail: Callable[[str], Exception], low: float | None = None,
+                   high: float | None = None, positive: bool = False) -> float:
+    """``value`` (a TOML number) as a finite float within the bounds; otherwise the
+    exception ``fail(problem)`` is raised, the problem said as ``must be > 0, got -1``.
+    Shared by every TOML reader (fault plans here, scenarios in world.scenario)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise fail(f"expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise fail(f"must be finite, got {value}")
+    if positive and not value > 0:
+        raise fail(f"must be > 0, got {value:g}")
+    if low is not None and value < low:
+        raise fail(f"must be >= {low:g}, got {value:g}")
+    if high is not None and value > high:
+        raise fail(f"must be <= {high:g}, got {value:g}")
+    return value
+
+
 class _Reader:
     """Typed access to one table of a plan, for one-line errors ``file: field: problem``."""
 
@@ -831,18 +852,7 @@ class _Reader:
         return self._check_number(key, value, low, high, positive)
 
     def _check_number(self, key, value, low, high, positive) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.fail(key, f"must be finite, got {value}")
-        if positive and not value > 0:
-            raise self.fail(key, f"must be > 0, got {value:g}")
-        if low is not None and value < low:
-            raise self.fail(key, f"must be >= {low:g}, got {value:g}")
-        if high is not None and value > high:
-            raise self.fail(key, f"must be <= {high:g}, got {value:g}")
-        return value
+        return checked_number(value, lambda problem: self.fail(key, problem), low, high, positive)
 
     def ramp(self, key: str, default: float | None = None, *, low: float | None = None,
              high: float | None = None, positive: bool = False) -> Ramp:

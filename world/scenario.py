@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.config import LAWS, LEADER_ESTIMATES, AgentConfig, Gains
-from agent.faults import FaultPlan, FaultPlanError, parse_fault_table, plan_to_toml, plan_warnings
+from agent.faults import FaultPlan, FaultPlanError, checked_number, parse_fault_table, plan_to_toml, plan_warnings
 from agent.laws import OBSERVER_KINDS, THETA_D_RATE_MODES
 from world.geometry import hull_depth
 from world.sensing import NoiseModel
@@ -318,17 +318,8 @@ class _Table:
                 raise self.fail(key, "missing")
             self.used.add(key)
             return default
-        value = self.raw(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.fail(key, f"must be finite, got {value}")
-        if positive and not value > 0:
-            raise self.fail(key, f"must be > 0, got {value:g}")
-        if nonnegative and value < 0:
-            raise self.fail(key, f"must be >= 0, got {value:g}")
-        return value
+        return checked_number(self.raw(key), lambda problem: self.fail(key, problem),
+                              low=0.0 if nonnegative else None, positive=positive)
 
     def optional_number(self, key: str, *, positive=False) -> float | None:
         return self.number(key, positive=positive) if key in self.data else None
