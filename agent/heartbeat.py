@@ -45,11 +45,13 @@ class Heartbeat:
     every ``resting_s`` (nobody waits for this process then: N agents waiting for the
     world need not flood it)."""
 
-    def __init__(self, send: Callable[[], None], period_s: float = HEARTBEAT_S, resting_s: float = RESTING_BEAT_S):
+    def __init__(self, send: Callable[[], None], period_s: float = HEARTBEAT_S, resting_s: float = RESTING_BEAT_S,
+                 clock: Callable[[], float] = time.monotonic):
         self._send = send
         self._period = self._awake = period_s
         self._resting = resting_s
-        self._last = -float("inf")  # when the process last sent anything (monotonic s)
+        self._clock = clock
+        self._last = -float("inf")  # when the process last sent anything (clock s)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
 
@@ -65,27 +67,34 @@ class Heartbeat:
 
     def mark(self) -> None:
         """Every judging receiver has just been sent data (it takes that as a beat)."""
-        self._last = time.monotonic()
+        self._last = self._clock()
 
     def counting(self, send: Callable[[bytes], None]) -> Callable[[bytes], None]:
         """``send`` whose every call is a :meth:`mark` (data to the only judging receiver)."""
         def sent(payload: bytes) -> None:
             send(payload)
-            self._last = time.monotonic()
+            self.mark()
 
         return sent
 
+    def tend(self) -> float:
+        """Beat if the process has been quiet for its period; the seconds until it must
+        look again (what the thread waits)."""
+        quiet = self._clock() - self._last
+        if quiet >= self._period:
+            self._send()
+            self.mark()
+            quiet = 0.0
+        return min(self._period - quiet, WAKE_SEEN_S)
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            quiet = time.monotonic() - self._last
-            if quiet >= self._period:
-                try:
-                    self._send()
-                except Exception as exc:  # e.g. the transport closed under it as the process ends
-                    print(f"heartbeat stopped: {exc!r}", file=sys.stderr, flush=True)
-                    return
-                self._last, quiet = time.monotonic(), 0.0
-            self._stop.wait(min(self._period - quiet, WAKE_SEEN_S))
+            try:
+                wait = self.tend()
+            except Exception as exc:  # e.g. the transport closed under it as the process ends
+                print(f"heartbeat stopped: {exc!r}", file=sys.stderr, flush=True)
+                return
+            self._stop.wait(wait)
 
     def stop(self) -> None:
         self._stop.set()

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.heartbeat import GONE_AFTER_S, SLOW_FACTOR, Heartbeat, Liveness, running_here
+from agent.heartbeat import GONE_AFTER_S, SLOW_FACTOR, WAKE_SEEN_S, Heartbeat, Liveness, running_here
 from agent.inbox import TickInputs, without_lost
 from tests.conftest import project_processes, shortened
 from tests.test_launcher import EXACT
@@ -169,21 +169,27 @@ def test_the_heartbeat_thread_beats_until_stopped():
     assert len(beats) == count
 
 
-def test_the_heartbeat_keeps_quiet_while_data_go_out():
+def test_the_heartbeat_beats_only_when_quiet_and_seldom_at_rest():
+    now = [10.0]
     beats = []
-    heartbeat = Heartbeat(lambda: beats.append(time.monotonic()), period_s=0.1)
+    heartbeat = Heartbeat(lambda: beats.append(now[0]), period_s=0.02, resting_s=0.2, clock=lambda: now[0])
     send = heartbeat.counting(lambda payload: None)
-    with heartbeat:
-        deadline = time.monotonic() + 10
-        while not beats:  # nothing sent yet: it beats at once
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
-        first = len(beats)
-        end = time.monotonic() + 0.3
-        while time.monotonic() < end:
-            send(b"data")  # a receiver takes these as beats
-            time.sleep(0.002)
-        assert len(beats) == first
+    assert heartbeat.tend() == pytest.approx(0.02) and beats == [10.0]  # nothing sent yet: beat
+    now[0] = 10.015
+    send(b"data")  # a receiver takes data as a beat
+    now[0] = 10.03
+    assert heartbeat.tend() == pytest.approx(0.005) and beats == [10.0]
+    now[0] = 10.036
+    assert heartbeat.tend() == pytest.approx(0.02) and beats == [10.0, 10.036]
+    heartbeat.rest()
+    now[0] = 10.2
+    assert heartbeat.tend() == pytest.approx(0.036) and len(beats) == 2  # quiet 0.164 s of 0.2 s
+    now[0] = 10.24
+    assert heartbeat.tend() == pytest.approx(WAKE_SEEN_S) and beats[-1] == 10.24  # a wake is seen in time
+    heartbeat.wake()
+    now[0] = 10.261
+    heartbeat.tend()
+    assert beats[-1] == 10.261
 
 
 def test_a_busy_agent_is_not_frozen(monkeypatch):
