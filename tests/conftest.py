@@ -47,3 +47,32 @@ def paper() -> Scenario:
 
 def shortened(scenario: Scenario, duration: float, **changes) -> Scenario:
     return _replace(scenario, duration=duration, **changes)
+
+
+def launch_controlled(scenario: Scenario, source: Path, out: Path, control):
+    """``launch_run`` with ``control(first_status)`` run in a thread once the run reports
+    its first status (e.g. to send ``zflock fault`` requests); returns the RunResult after
+    both ended, and raises what ``control`` raised."""
+    import threading
+
+    from tools.launcher import launch_run
+
+    threads, errors = [], []
+
+    def guarded(status: dict) -> None:
+        try:
+            control(status)
+        except Exception as exc:  # raised in the test's thread below
+            errors.append(exc)
+
+    def on_status(status: dict) -> None:
+        if not threads:
+            threads.append(threading.Thread(target=guarded, args=(status,)))
+            threads[0].start()
+
+    result = launch_run(scenario, str(source), out, on_status=on_status)
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return result

@@ -1,15 +1,13 @@
 """``zflock fault set|clear|show`` against a running lockstep run."""
 
 import json
-import threading
 
 from typer.testing import CliRunner
 
 from agent.faults import Faults, parse_fault_table
-from tests.conftest import shortened
+from tests.conftest import launch_controlled, shortened
 from tools.cli import app
 from tools.faultctl import request
-from tools.launcher import launch_run
 from tools.reference import run_reference
 from world.scenario import scenario_to_toml
 
@@ -24,28 +22,16 @@ def test_live_set_and_clear_apply_from_their_ticks_and_replay_in_the_reference(p
     plan_file = tmp_path / "cut.toml"
     plan_file.write_text(HALF)
     out = tmp_path / "run"
-    replies, errors = {}, []
+    replies = {}
 
-    def control(now: int) -> None:
-        try:
-            replies["show"] = request(out, "show")
-            replies["set"] = request(out, "set", plan_file, tick=now + 150)
-            replies["clear"] = request(out, "clear", tick=now + 250)
-        except Exception as exc:  # reported by the main thread
-            errors.append(exc)
+    def control(status) -> None:
+        now = status["tick"]
+        replies["show"] = request(out, "show")
+        replies["set"] = request(out, "set", plan_file, tick=now + 150)
+        replies["clear"] = request(out, "clear", tick=now + 250)
 
-    threads = []
-
-    def on_status(status):
-        if not threads:
-            threads.append(threading.Thread(target=control, args=(status["tick"],)))
-            threads[0].start()
-
-    result = launch_run(scenario, str(source), out, on_status=on_status)
-    for t in threads:
-        t.join()
+    result = launch_controlled(scenario, source, out, control)
     assert result.ok, result.failure
-    assert not errors, errors
     start, end = replies["set"]["applied_from_tick"], replies["clear"]["applied_from_tick"]
     assert replies["show"]["plans"] == [{"from_tick": 0, "toml": ""}]
     assert 0 < start < end < scenario.ticks

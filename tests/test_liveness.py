@@ -229,7 +229,7 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     said = printed.get()
     assert f"agent 3 crashed (silent {1e3 * crash['silent_s']:.0f} ms, token gone)" in said
     assert f"agent 3 rejoined (pid {replacement.pid})" in said
-    assert f"agent 3 (pid {victim}) exited with code -9; the run went on without it" in said
+    assert f"agent 3 (pid {victim}) was killed by SIGKILL; the run went on without it" in said
     latencies = {"world": crash["wall"] - killed}
     for j in (1, 2, 4):
         seen = _about(live["neighbours"][str(j)], 3, killed)[0]

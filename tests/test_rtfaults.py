@@ -16,11 +16,10 @@ from agent.faults import LinkFates, parse_fault_text
 from agent.rtfaults import AgentFaults, WorldFaults
 from agent.transport import MemoryBus, MemoryTransport
 from agent.wire import Codec, Estimate, Keys, Sensing
-from tests.conftest import project_processes, shortened
+from tests.conftest import launch_controlled, project_processes, shortened
 from tests.deploy_procs import log_tail
 from tools.cli import app
 from tools.faultctl import request
-from tools.launcher import launch_run
 from world.scenario import scenario_to_toml
 
 ZFLOCK = shutil.which("zflock", path=str(Path(sys.executable).parent)) or "zflock"
@@ -160,27 +159,16 @@ def test_live_fault_set_changes_what_a_running_realtime_run_receives(paper, tmp_
     source.write_text(scenario_to_toml(scenario))
     cut.write_text(CUT)
     out = tmp_path / "run"
-    replies, errors, threads = {}, [], []
+    replies = {}
 
-    def control() -> None:
-        try:
-            # the CLI's own function, in this process: no interpreter start-up on a loaded machine
-            replies["set"] = CliRunner().invoke(app, ["fault", "set", str(out), str(cut)])
-            replies["shown"] = shown = request(out, "show")
-            replies["clear"] = request(out, "clear", tick=shown["plans"][-1]["from_tick"] + 150)
-        except Exception as exc:  # reported by the main thread
-            errors.append(exc)
+    def control(_status) -> None:
+        # the CLI's own function, in this process: no interpreter start-up on a loaded machine
+        replies["set"] = CliRunner().invoke(app, ["fault", "set", str(out), str(cut)])
+        replies["shown"] = shown = request(out, "show")
+        replies["clear"] = request(out, "clear", tick=shown["plans"][-1]["from_tick"] + 150)
 
-    def on_status(status):
-        if not threads:
-            threads.append(threading.Thread(target=control))
-            threads[0].start()
-
-    result = launch_run(scenario, str(source), out, on_status=on_status)
-    for t in threads:
-        t.join()
+    result = launch_controlled(scenario, source, out, control)
     assert result.ok, result.failure
-    assert not errors, errors
     assert replies["set"].exit_code == 0, replies["set"].output
     said = " ".join(replies["set"].output.split())  # the console wraps long lines
     assert "acknowledged by agents [1, 2, 3, 4, 5]" in said

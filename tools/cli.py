@@ -121,8 +121,10 @@ def _liveness_summary(metrics: dict) -> None:
         console.print(f"t = {e['t_s']:.2f} s: agent {e['peer']} {e['event']} ({what} {1e3 * e['silent_s']:.0f} ms{token})")
     for e in metrics.get("liveness", {}).get("joined", []):
         console.print(f"agent {e['agent']} rejoined (pid {e['pid']})")
+    from tools.launcher import exit_text
+
     for e in metrics.get("agent_exits", []):
-        console.print(f"{e['role']} (pid {e['pid']}) exited with code {e['exit_code']}; the run went on without it")
+        console.print(f"{e['role']} (pid {e['pid']}) {exit_text(e['exit_code'])}; the run went on without it")
 
 
 def _progress() -> Progress:

@@ -243,7 +243,7 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             if child is world and exits is None:
                 _let_agents_notice(children, servers)
             detail = child.last_error_line()
-            return f"{child.role} (pid {child.popen.pid}) {_exit_text(rc)}" + (f": {detail}" if detail else "")
+            return f"{child.role} (pid {child.popen.pid}) {exit_text(rc)}" + (f": {detail}" if detail else "")
         if world_done_at is not None:
             if all(c.popen.poll() is not None or c.role in lost for c in children if c not in servers):
                 return ""
@@ -279,7 +279,7 @@ def _let_agents_leave(children: list[Child], servers, exits: list[dict]) -> None
             exits.append(_exit_record(c) | {"after_world_loss": True})
 
 
-def _exit_text(rc: int) -> str:
+def exit_text(rc: int) -> str:
     if rc < 0:
         try:
             return f"was killed by {signal.Signals(-rc).name}"
