@@ -2,7 +2,7 @@
 
 Nobody waits for anybody: every period (``cfg.dt``, 1/30 s by default) the loop takes the
 newest measurement its body holds and the newest estimate of each neighbour, as they are,
-runs the same pure :func:`agent.step.agent_step` as lockstep, publishes its estimate and
+runs the same pure step as lockstep (:func:`agent.step.create_agent_step`), publishes its estimate and
 hands the command to the body. When the newest measurement is older than the watchdog bound
 the loop does not step and halts the body instead; it resumes on fresh data.
 
