@@ -1,9 +1,12 @@
 """The wire contract: every key expression and every message schema of a run.
 
 Nothing else in the project spells a key or packs a message. A message is a msgpack array
-``[version, run_id, kind, sender, tick, body]``; ``body`` is a kind-specific array of plain
-floats and ints. Sender 0 is the world; agents are 1..N. Decoding validates everything and
-raises :class:`WireError` with a short reason, which receivers count and drop.
+``[version, run_id, kind, sender, tick, body]``; ``body`` is a kind-specific array. The
+vectors of the per-tick kinds (SENSE, ESTIMATE, COMMAND) travel as *float blocks*: msgpack
+bin values holding little-endian IEEE doubles, one block per message part, decoded with one
+``np.frombuffer`` instead of a Python float per element; other kinds carry plain floats and
+ints. Sender 0 is the world; agents are 1..N. Decoding validates everything and raises
+:class:`WireError` with a short reason, which receivers count and drop.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from enum import IntEnum
 import msgpack
 import numpy as np
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2  # 2: float blocks in SENSE, ESTIMATE and COMMAND
 WORLD_ID = 0
 ROOT = "zflock"
 MAX_PAYLOAD = 1 << 16  # bytes; the largest real message (sensing of 50 neighbours) is ~3 kB
@@ -277,6 +280,14 @@ def _floats(values: np.ndarray) -> list[float]:
     return np.asarray(values, dtype=float).ravel().tolist()
 
 
+_F8 = np.dtype("<f8")
+
+
+def _block(values) -> bytes:
+    """``values`` (any shape) as a float block: little-endian doubles, C order."""
+    return np.asarray(values, dtype=_F8).tobytes()
+
+
 class Codec:
     """Packs and unpacks the messages of one run (one run id, one observer count K)."""
 
@@ -341,22 +352,25 @@ class Codec:
         return self._pack(Kind.FAULT_LEDGER, sender, -1, [body])
 
     def sense(self, s: Sensing) -> bytes:
+        """Body ``[t, compass or nil, block(rel_positions, rel_headings), block(references)
+        or nil, block(reference_rate) or nil]``."""
         body = [
-            s.t,
-            _floats(s.rel_positions),
-            _floats(s.rel_headings),
-            s.compass,
-            None if s.references is None else _floats(s.references),
-            None if s.reference_rate is None else _floats(s.reference_rate),
+            float(s.t),
+            None if s.compass is None else float(s.compass),
+            _block(s.rel_positions) + _block(s.rel_headings),
+            None if s.references is None else _block(s.references),
+            None if s.reference_rate is None else _block(s.reference_rate),
         ]
         return self._pack(Kind.SENSE, WORLD_ID, s.tick, body)
 
     def estimate(self, e: Estimate) -> bytes:
-        return self._pack(Kind.ESTIMATE, e.sender, e.tick, [_floats(e.estimates), _floats(e.velocity)])
+        """Body ``[block(estimates, velocity)]``."""
+        return self._pack(Kind.ESTIMATE, e.sender, e.tick, [_block(e.estimates) + _block(e.velocity)])
 
     def command(self, c: Command) -> bytes:
-        body = [c.v, c.w, c.theta_tilde, _floats(c.u), _floats(c.estimates)]
-        return self._pack(Kind.COMMAND, c.sender, c.tick, body)
+        """Body ``[block(v, w, theta_tilde, u, estimates)]``."""
+        head = _block((c.v, c.w, c.theta_tilde))
+        return self._pack(Kind.COMMAND, c.sender, c.tick, [head + _block(c.u) + _block(c.estimates)])
 
     # -- decoder --------------------------------------------------------------------
     @staticmethod
@@ -413,36 +427,29 @@ class Codec:
     def _body(self, kind: Kind, sender: int, tick: int, body: list) -> object:
         # the lockstep kinds first: they are nearly every message
         if kind is Kind.SENSE:
-            t, rel_pos, rel_head, compass, refs, ref_rate = body
-            rel_head = _vector(rel_head, None)
+            t, compass, relative, refs, ref_rate = body
+            relative = _float_block(relative, None)
+            m, rest = divmod(relative.size, 3)
+            if rest:
+                raise WireError("wrong vector length")
             return Sensing(
                 tick=tick,
                 t=_finite(t),
-                rel_positions=_vector(rel_pos, 2 * rel_head.size).reshape(-1, 2),
-                rel_headings=rel_head,
+                rel_positions=relative[: 2 * m].reshape(m, 2),
+                rel_headings=relative[2 * m:],
                 compass=None if compass is None else _finite(compass),
-                references=None if refs is None else _vector(refs, 2 * self.k).reshape(self.k, 2),
-                reference_rate=None if ref_rate is None else _vector(ref_rate, 2),
+                references=None if refs is None else _float_block(refs, 2 * self.k).reshape(self.k, 2),
+                reference_rate=None if ref_rate is None else _float_block(ref_rate, 2),
             )
         if kind is Kind.ESTIMATE:
-            estimates, velocity = body
-            return Estimate(
-                sender=sender,
-                tick=tick,
-                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
-                velocity=_vector(velocity, 2),
-            )
+            (values,) = body
+            values = _float_block(values, 2 * self.k + 2)
+            return Estimate(sender, tick, values[:-2].reshape(self.k, 2), values[-2:])
         if kind is Kind.COMMAND:
-            v, w, theta_tilde, u, estimates = body
-            return Command(
-                sender=sender,
-                tick=tick,
-                v=_finite(v),
-                w=_finite(w),
-                theta_tilde=_finite(theta_tilde),
-                u=_vector(u, 2),
-                estimates=_vector(estimates, 2 * self.k).reshape(self.k, 2),
-            )
+            (values,) = body
+            values = _float_block(values, 5 + 2 * self.k)
+            v, w, theta_tilde = values[:3].tolist()
+            return Command(sender, tick, v, w, theta_tilde, values[3:5], values[5:].reshape(self.k, 2))
         if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK, Kind.HEARTBEAT):
             return None
         if kind is Kind.AGENT_LOST:
@@ -517,6 +524,24 @@ def _finite(x: object) -> float:
     if type(x) not in (float, int) or not math.isfinite(x):
         raise WireError("non-finite or non-numeric value")
     return float(x)
+
+
+def _float_block(raw: object, size: int | None) -> np.ndarray:
+    """A float block of ``size`` doubles (any number with None) as a read-only array."""
+    if type(raw) is not bytes:
+        raise WireError("not a float block")
+    if len(raw) % 8 or (size is not None and len(raw) != 8 * size):
+        raise WireError("wrong vector length")
+    values = np.frombuffer(raw, _F8)
+    # one exact sum is nan or inf if any element is (it also rejects sums past 1e308: no
+    # physical quantity of a run is that large)
+    try:
+        finite = math.isfinite(math.fsum(values.tolist()))
+    except (OverflowError, ValueError):  # an overflowing sum, or inf - inf
+        finite = False
+    if not finite:
+        raise WireError("non-finite value")
+    return values
 
 
 def _vector(values: object, size: int | None) -> np.ndarray:

@@ -60,7 +60,8 @@ def malformed_payloads(rng: np.random.Generator, count: int) -> list[bytes]:
         lambda: msgpack.packb([WIRE_VERSION + 1, RUN, int(Kind.ESTIMATE), 1, 3, [[0.0, 0.0], [0.0, 0.0]]]),  # version
         lambda: msgpack.packb([WIRE_VERSION, "other-run", int(Kind.COMMAND), 1, 3, [0.0, 0.0, 0.0, [0.0, 0.0], [0.0, 0.0]]]),
         lambda: msgpack.packb([WIRE_VERSION, RUN, int(Kind.ESTIMATE), 1, 3, [["x", 1], [None, 2.0]]]),  # types
-        lambda: msgpack.packb([WIRE_VERSION, RUN, int(Kind.SENSE), 0, 3, [0.1, [float("nan")] * 8, [0.0] * 4, None, None, None]]),
+        lambda: msgpack.packb([WIRE_VERSION, RUN, int(Kind.SENSE), 0, 3,
+                               [0.1, None, np.full(12, np.nan).tobytes(), None, None]]),  # nan block
         lambda: msgpack.packb([WIRE_VERSION, RUN, 42, 1, 3, []]),  # kind
         lambda: b"\x92" + b"\x00" * 70_000,  # oversized
     ]

@@ -1,10 +1,28 @@
 import math
+import struct
 
 import msgpack
 import numpy as np
 import pytest
 
-from agent.wire import Codec, Command, Estimate, Keys, Kind, Sensing, WireError
+from agent.wire import WIRE_VERSION, Codec, Command, Estimate, Keys, Kind, Sensing, WireError
+
+
+def floats(*values: float) -> bytes:
+    """A float block as the wire spells it: little-endian IEEE doubles."""
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+def envelope(kind: int, sender: int, body: list) -> bytes:
+    return msgpack.packb([WIRE_VERSION, "run1", kind, sender, 0, body], use_bin_type=True)
+
+
+def test_a_float_block_is_little_endian_doubles_in_c_order(codec):
+    """The bytes of an estimate, spelled out by hand (K = 1): x^ then the velocity."""
+    payload = codec.estimate(Estimate(2, 7, np.array([[0.5, -1.0]]), np.array([0.25, 3.0])))
+    expected = msgpack.packb([WIRE_VERSION, "run1", int(Kind.ESTIMATE), 2, 7, [floats(0.5, -1.0, 0.25, 3.0)]],
+                             use_bin_type=True)
+    assert payload == expected
 
 
 @pytest.fixture
@@ -53,15 +71,24 @@ def test_control_messages(codec):
     [
         (b"\xc1", "undecodable"),
         (msgpack.packb({"a": 1}), "not an envelope"),
-        (msgpack.packb([2, "run1", 4, 1, 0, []]), "version"),
-        (msgpack.packb([1, "other", 4, 1, 0, []]), "run id"),
-        (msgpack.packb([1, "run1", 99, 1, 0, []]), "kind"),
-        (msgpack.packb([1, "run1", 4, -1, 0, []]), "header"),
-        (msgpack.packb([1, "run1", 4, 1, 0, [[0.1, 0.2, 0.3], [0.0, 0.0]]]), "wrong vector length"),
-        (msgpack.packb([1, "run1", 4, 1, 0, [[0.1, float("nan")], [0.0, 0.0]]]), "non-finite"),
-        (msgpack.packb([1, "run1", 4, 1, 0, [["a", 1.0], [0.0, 0.0]]]), "non-numeric"),
-        (msgpack.packb([1, "run1", 4, 1, 0, [1]]), "estimate body"),
-        (msgpack.packb([1, "run1", 2, 1, -1, ["pid"]]), "ready body"),
+        (msgpack.packb([WIRE_VERSION + 1, "run1", 4, 1, 0, []]), "version"),
+        (msgpack.packb([WIRE_VERSION, "other", 4, 1, 0, []]), "run id"),
+        (msgpack.packb([WIRE_VERSION, "run1", 99, 1, 0, []]), "kind"),
+        (msgpack.packb([WIRE_VERSION, "run1", 4, -1, 0, []]), "header"),
+        (envelope(4, 1, [floats(0.1, 0.2, 0.3)]), "wrong vector length"),  # K = 1: 4 doubles
+        (envelope(4, 1, [floats(0.1, 0.2, 0.3, 0.0, 0.0)]), "wrong vector length"),
+        (envelope(4, 1, [floats(0.1, float("nan"), 0.0, 0.0)]), "non-finite"),
+        (envelope(4, 1, [floats(0.1, float("-inf"), 0.0, 0.0)]), "non-finite"),
+        (envelope(4, 1, [floats(1e308, 1e308, 0.0, 0.0)]), "non-finite"),  # a sum past any physical magnitude
+        (envelope(4, 1, [floats(0.1, 0.2, 0.3, 0.0)[:-1]]), "wrong vector length"),  # not whole doubles
+        (envelope(4, 1, [[0.1, 0.2, 0.3, 0.0]]), "not a float block"),
+        (envelope(4, 1, [1]), "not a float block"),
+        (envelope(4, 1, [floats(0.0, 0.0), floats(0.0, 0.0)]), "estimate body"),
+        (envelope(5, 1, [floats(*[0.0] * 6)]), "wrong vector length"),  # a command of K = 1 has 7
+        (envelope(3, 0, [0.0, None, floats(0.0, 0.0), None, None]), "wrong vector length"),  # 3 per neighbour
+        (envelope(3, 0, [0.0, None, floats(*[0.0] * 3), floats(0.0), None]), "wrong vector length"),  # 2 K refs
+        (envelope(3, 0, [0.0, None, floats(*[0.0] * 3), None]), "sense body"),
+        (msgpack.packb([WIRE_VERSION, "run1", 2, 1, -1, ["pid"]]), "ready body"),
         (b"\x00" * 70000, "oversized"),
     ],
 )
@@ -85,6 +112,6 @@ def test_heartbeat_and_agent_lost_round_trip_and_bad_bodies_are_rejected():
     assert codec.decode(codec.agent_lost(3, 111, "frozen")) == (Kind.AGENT_LOST, 0, 111, (3, "frozen"))
     for body in ([0, "why"], ["3", "why"], [3, 7], [3]):
         with pytest.raises(WireError, match="agent_lost body"):
-            codec.decode(msgpack.packb([1, "r1", int(Kind.AGENT_LOST), 0, 5, body]))
+            codec.decode(msgpack.packb([WIRE_VERSION, "r1", int(Kind.AGENT_LOST), 0, 5, body]))
     keys = Keys("r1")
     assert (keys.agent_beat(2), keys.world_beat()) == ("zflock/r1/beat/agent/2", "zflock/r1/beat/world")
