@@ -68,6 +68,11 @@ CASES = [
     ("loss-policy", GOOD + '\n[liveness]\non_agent_loss = "ignore"\n', 'liveness.on_agent_loss: \'ignore\' is not one of abort, continue'),
     ("frozen-too-short", GOOD + "\n[liveness]\nfrozen_after_s = 0.01\n", r"liveness.frozen_after_s: 0.01 s is under 0.05 s"),
     ("liveness-unknown", GOOD + "\n[liveness]\nlease = 1.0\n", "liveness.lease: unknown key"),
+    ("sense-not-a-fraction", GOOD + "\n[realtime]\nsense_hz = 30.0\n",
+     r"realtime.sense_hz: 30 Hz is not world_hz \(100 Hz\) divided by a whole number"),
+    ("sense-too-fast", GOOD + "\n[realtime]\nsense_hz = 200.0\n", r"realtime.sense_hz: 200 Hz is not world_hz"),
+    ("sense-too-slow", GOOD + "\n[realtime]\nsense_hz = 5.0\n",
+     r"realtime.sense_hz: 5 Hz leaves 0.2 s between measurements, not less than watchdog_s \(0.1 s\)"),
 ]
 
 runner = CliRunner()

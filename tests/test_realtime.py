@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,24 @@ def test_realtime_paper_run_converges_and_records_timing(paper, tmp_path):
     assert cfg["dt"] == 1 / 30  # the realtime agent's own control period
     report = write_report(load_run(out))
     assert out / "realtime.png" in report.written
+
+
+def test_measurements_at_the_control_rate_arrive_every_fifth_world_tick(paper, tmp_path):
+    """``realtime.sense_hz = 20`` with the world at 100 Hz: each agent is sent its
+    measurement on world ticks 0, 5, 10, ... only, and steps on those."""
+    rates = replace(paper.realtime, control_hz=20.0, sense_hz=20.0)
+    source = tmp_path / "sensed.toml"
+    source.write_text(scenario_to_toml(shortened(paper, 3.0, clock="realtime", realtime=rates)))
+    out = tmp_path / "run"
+    proc = subprocess.run([ZFLOCK, "run", str(source), "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
+    rt = json.loads((out / "metrics.json").read_text())["realtime"]
+    assert (rt["world_hz"], rt["sense_hz"], rt["control_hz"]) == (100.0, 20.0, 20.0)
+    timing = np.load(out / "realtime.npz")
+    for i in range(1, paper.n + 1):
+        used = timing[f"agent{i}_sensing_tick"]
+        used = used[used >= 0]
+        assert used.size > 20 and np.all(used % 5 == 0), used[used % 5 != 0][:5]
 
 
 def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_world_is_frozen(paper, tmp_path):

@@ -1,10 +1,12 @@
 import copy
 import tomllib
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from world.scenario import (
+    RealtimeRates,
     ScenarioError,
     builtin_names,
     dumps_toml,
@@ -194,3 +196,11 @@ def test_liveness_policy_defaults_reads_and_round_trips():
     text = scenario_to_toml(strict)
     assert '[liveness]\non_agent_loss = "continue"\nfrozen_after_s = 0.25\n' in text
     assert parse_scenario(text, "x.toml").liveness == LivenessPolicy("continue", 0.25)
+
+
+def test_sense_rate_round_trips_and_counts_world_ticks():
+    base = load_scenario("paper-flocking")
+    assert base.realtime.sense_hz is None and base.realtime.sense_every == 1
+    sensed = replace(base, clock="realtime", realtime=RealtimeRates(control_hz=20.0, world_hz=100.0, sense_hz=25.0))
+    again = parse_scenario(scenario_to_toml(sensed), "again.toml")
+    assert again.realtime == sensed.realtime and again.realtime.sense_every == 4

@@ -59,6 +59,9 @@ DEFAULT_NS = (5, 20, 50)
 DEFAULT_REPEAT = 3
 QUICK_TICKS = 40
 REALTIME_HZ = 20.0  # agents' control rate of the realtime measurement
+# each agent is sent its measurement at its control rate (realtime.sense_hz): a robot that
+# samples its sensors when it steps needs no more
+REALTIME_SENSE_HZ = REALTIME_HZ
 REALTIME_NS = (5, 10, 20, 30, 50)
 REALTIME_S = 3.0  # wall seconds of each realtime run (after readiness)
 REALTIME_MISSED_LIMIT = 0.01  # a realtime run passes with fewer missed deadlines than this share
@@ -537,7 +540,8 @@ def run_bench(
         realtime_runs = []
         for n in sorted(realtime_ns):
             rt_ticks = int(round(realtime_s / 0.01)) + 1
-            scenario, source = _lattice_file(root, n, rt_ticks, "realtime", control_hz=REALTIME_HZ)
+            scenario, source = _lattice_file(root, n, rt_ticks, "realtime", control_hz=REALTIME_HZ,
+                                           sense_hz=REALTIME_SENSE_HZ)
             run = attempt(
                 f"realtime N={n}", root / f"realtime-n{n}", lambda folder: realtime_once(scenario, source, folder)
             )
@@ -620,6 +624,7 @@ def run_bench(
         "realtime": {
             "control_hz": REALTIME_HZ,
             "world_hz": 100.0,
+            "sense_hz": REALTIME_SENSE_HZ,
             "seconds": realtime_s,
             "missed_limit": REALTIME_MISSED_LIMIT,
             "ns": sorted(realtime_ns),
@@ -635,8 +640,9 @@ def run_bench(
     }
 
 
-def _lattice_file(root: Path, n: int, ticks: int, prefix: str, control_hz: float | None = None):
-    scenario, text = lattice_scenario(n, ticks=ticks, control_hz=control_hz)
+def _lattice_file(root: Path, n: int, ticks: int, prefix: str, control_hz: float | None = None,
+                  sense_hz: float | None = None):
+    scenario, text = lattice_scenario(n, ticks=ticks, control_hz=control_hz, sense_hz=sense_hz)
     source = root / f"{prefix}-lattice-{n}.toml"
     source.write_text(text)
     return scenario, source
@@ -695,7 +701,8 @@ def realtime_table(result: dict) -> Table:
     rt = result["realtime"]
     table = Table(
         title=(
-            f"realtime: agents at {rt['control_hz']:g} Hz, world at {rt['world_hz']:g} Hz, {rt['seconds']:g} s each; "
+            f"realtime: agents at {rt['control_hz']:g} Hz, world at {rt['world_hz']:g} Hz, "
+            f"measurements at {rt.get('sense_hz') or rt['world_hz']:g} Hz, {rt['seconds']:g} s each; "
             f"largest N under {rt['missed_limit']:.0%} missed deadlines: {rt['largest_n_at_20hz_under_1pct_missed']}"
         ),
         caption="missed: control slots without a step of their own (the agents' REPORTs), of all agents' slots",

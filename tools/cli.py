@@ -75,7 +75,8 @@ def check(scenario: ScenarioArg = DEFAULT_SCENARIO, faults: FaultsOpt = None) ->
     table.add_row("observer", f"{s.observer} (compass {'on' if s.compass else 'off'}), theta_d rate: {s.theta_d_rate}")
     table.add_row("dt / duration", f"{s.dt:g} s / {s.duration:g} s ({s.ticks} ticks)")
     r = s.realtime
-    table.add_row("realtime rates", f"agents {r.control_hz:g} Hz, world {r.world_hz:g} Hz, watchdog {r.watchdog_s:g} s")
+    sensed = f", measurements {r.sense_hz:g} Hz" if r.sense_hz is not None else ""
+    table.add_row("realtime rates", f"agents {r.control_hz:g} Hz, world {r.world_hz:g} Hz{sensed}, watchdog {r.watchdog_s:g} s")
     if s.faults is not None:
         f = s.faults
         age = f"max age {f.max_age:g} s" if f.staleness == "max_age" else "hold-last"

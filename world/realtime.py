@@ -1,7 +1,8 @@
 """The world of the ``realtime`` clock: fixed wall-clock integration, nobody waits.
 
 Every 1/world_hz seconds (100 Hz by default, on absolute deadlines) the world publishes each
-agent's measurement of the current poses, records, and integrates every unicycle exactly over
+agent's measurement of the current poses (every ``sense_every`` world ticks when the scenario
+sets ``realtime.sense_hz``), records, and integrates every unicycle exactly over
 the period with that robot's newest command held. A command older than the watchdog bound
 (0.1 s by default) is not applied: the simulated robot stops by itself, as a GRITSbot's
 firmware does. When the world falls behind it integrates the missed periods back to back
@@ -274,6 +275,7 @@ def run_realtime_world(
         last_status = previous = loop_start
         with box.changed:
             box.watch.start(loop_start)
+        next_sense = 0  # the first world tick of the next measurement (every rates.sense_every)
         for tick in range(ticks):
             due = loop_start + tick * dt
             with box.changed:
@@ -291,10 +293,11 @@ def run_realtime_world(
             else:
                 fresh_pose = np.ones(n, dtype=bool)
             # Behind by more than a period: this measurement is superseded at once, skip it.
-            if now < due + dt:
+            if tick >= next_sense and now < due + dt:
                 for i, sensing in zip(agent_ids, world.sense_all(tick)):
                     if fresh_pose[i - 1]:
                         send_sense[i](codec.sense(sensing))
+                next_sense = tick + rates.sense_every
             commands, raw, fresh = hold.snapshot(now)
             # A crashed or frozen agent's robot is held still at once, not after the watchdog.
             inputs = clamp_inputs(raw * ~lost[:, None], world_scenario.v_max, world_scenario.w_max)
@@ -423,6 +426,7 @@ def realtime_section(
     section = {
         "world_hz": rates.world_hz,
         "control_hz": rates.control_hz,
+        "sense_hz": rates.world_hz / rates.sense_every,
         "watchdog_s": rates.watchdog_s,
         "world": {
             "steps": int(world_period.size),

@@ -36,16 +36,26 @@ class RealtimeRates:
     Attributes
     ----------
     control_hz : each agent's own control loop, Hz (30 Hz as on the Robotarium).
-    world_hz : the world's integration and sensing rate, Hz.
+    world_hz : the world's integration rate, Hz.
     watchdog_s : a robot stops when its newest command or measurement is older, s.
     silence_s : a process not heard for longer is taken for frozen (held still, left out
         of its neighbours' sums until heard again), s; more than two control periods.
+    sense_hz : how often each agent is sent its measurement, Hz; a whole fraction of
+        ``world_hz`` (None: every world tick). A robot that samples its sensors at its own
+        control rate needs no more, and N agents then cost the world N measurements per
+        control period instead of per world tick.
     """
 
     control_hz: float = 30.0
     world_hz: float = 100.0
     watchdog_s: float = 0.1
     silence_s: float = 0.25
+    sense_hz: float | None = None
+
+    @property
+    def sense_every(self) -> int:
+        """World ticks from one measurement to the next."""
+        return 1 if self.sense_hz is None else round(self.world_hz / self.sense_hz)
 
 
 AGENT_LOSS_POLICIES = ("abort", "continue")
@@ -586,9 +596,19 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
         world_hz=rt.number("world_hz", RealtimeRates.world_hz, positive=True),
         watchdog_s=rt.number("watchdog_s", RealtimeRates.watchdog_s, positive=True),
         silence_s=rt.number("silence_s", RealtimeRates.silence_s, positive=True),
+        sense_hz=rt.optional_number("sense_hz", positive=True),
     )
     if realtime.silence_s <= 2.0 / realtime.control_hz:
         raise rt.fail("silence_s", f"{realtime.silence_s:g} s is not more than two control periods (2/control_hz)")
+    if realtime.sense_hz is not None:
+        ratio = realtime.world_hz / realtime.sense_hz
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise rt.fail("sense_hz", f"{realtime.sense_hz:g} Hz is not world_hz ({realtime.world_hz:g} Hz) "
+                                      "divided by a whole number (the world measures on its own ticks)")
+        if 1.0 / realtime.sense_hz >= realtime.watchdog_s:
+            raise rt.fail("sense_hz", f"{realtime.sense_hz:g} Hz leaves {1.0 / realtime.sense_hz:g} s between "
+                                      f"measurements, not less than watchdog_s ({realtime.watchdog_s:g} s): "
+                                      "every robot would stop between two")
     rt.reject_unknown()
     live = top.table("liveness", required=False)
     liveness = LivenessPolicy(
@@ -797,7 +817,7 @@ def scenario_to_dict(s: Scenario) -> dict:
     if s.noise.active:
         data["noise"] = {f.name: getattr(s.noise, f.name) for f in fields(s.noise)}
     if s.clock == "realtime" or s.realtime != RealtimeRates():
-        data["realtime"] = {f.name: getattr(s.realtime, f.name) for f in fields(s.realtime)}
+        data["realtime"] = {k: v for k, v in _fields(s.realtime).items() if v is not None}
     if s.liveness != LivenessPolicy():
         data["liveness"] = _fields(s.liveness)
     return data
