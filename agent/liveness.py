@@ -11,6 +11,14 @@ the world at its own), so silence is news. Two rules, evaluated on the listener'
 
 A lost peer heard again (a resumed process, a replacement under the same id, a false alarm)
 is *back*. Every transition is a :class:`LivenessEvent`, kept in order.
+
+The listener guards against its own stalls, as the lockstep judge does
+(:mod:`agent.heartbeat`): when it has not looked for longer than ``frozen_after_s`` (it was
+stopped, or starved on a loaded machine), the silences it would measure are its own, and
+every peer's clock restarts. With ``corroborate`` (a listener of many peers, the world) a
+peer is frozen only while another peer was heard within ``frozen_after_s / 2``: when all go
+silent together, the stall is far more likely on the listening side (its receive threads
+starved) than in every peer at once.
 """
 
 from __future__ import annotations
@@ -70,20 +78,28 @@ class PeerWatch:
         The peers' sending period, s (the crash rule waits ``CRASH_SILENCE_PERIODS`` of it).
     frozen_after_s : float
         Silence that means frozen, s (> period_s).
+    corroborate : bool
+        Frozen only while another peer was heard within ``frozen_after_s / 2``.
     """
 
-    def __init__(self, peers, period_s: float, frozen_after_s: float):
+    def __init__(self, peers, period_s: float, frozen_after_s: float, corroborate: bool = False):
         self.crash_after_s = CRASH_SILENCE_PERIODS * period_s
         self.frozen_after_s = frozen_after_s
+        self.corroborate = corroborate
         self.last: dict[int, float] = {p: -math.inf for p in peers}
         self.dropped: dict[int, float] = {}
         self.state: dict[int, str] = {p: "alive" for p in self.last}
         self.events: list[LivenessEvent] = []
         self.watching = False
+        self._looked = -math.inf  # the last check (or the start), listener's monotonic s
 
     def start(self, now: float) -> None:
         """Begin judging silence (before this, e.g. while a run gets ready, nobody is lost)."""
         self.watching = True
+        self._restart(now)
+
+    def _restart(self, now: float) -> None:
+        self._looked = now
         for p, t in self.last.items():
             self.last[p] = max(t, now)
 
@@ -113,16 +129,24 @@ class PeerWatch:
         drops is reported again as crashed)."""
         if not self.watching:
             return []
+        if now - self._looked > self.frozen_after_s:
+            self._restart(now)  # the listener itself was away: nothing it measured is news
+            return []
+        self._looked = now
         found = []
         for p, last in self.last.items():
             silent = now - last
             if p in self.dropped and silent >= self.crash_after_s and self.state[p] != "crashed":
                 self.state[p] = "crashed"
                 found.append(self._event(p, "crashed", now, silent, now - self.dropped[p]))
-            elif silent >= self.frozen_after_s and self.state[p] == "alive":
+            elif silent >= self.frozen_after_s and self.state[p] == "alive" and self._others_heard(p, now):
                 self.state[p] = "frozen"
                 found.append(self._event(p, "frozen", now, silent, None))
         return found
+
+    def _others_heard(self, peer: int, now: float) -> bool:
+        recent = now - self.frozen_after_s / 2
+        return not self.corroborate or any(t >= recent for q, t in self.last.items() if q != peer)
 
     def next_check(self, now: float) -> float:
         """The earliest instant (monotonic s) at which :meth:`check` may find something new."""

@@ -38,7 +38,7 @@ def _watch():
 
 def test_a_dropped_token_is_a_crash_only_once_the_peer_is_also_silent():
     w = PeerWatch([1], PERIOD, 0.5)
-    w.start(0.0)
+    w.start(0.9)
     w.heard(1, 1.0)
     w.token(1, False, 1.01)
     assert w.check(1.05) == [] and not w.lost(1)  # token gone, but it spoke 50 ms ago
@@ -65,6 +65,26 @@ def test_silence_alone_is_a_freeze_and_being_heard_again_is_back():
     w.token(1, False, 1.1)  # a frozen peer whose token then drops: crashed
     assert [(e.peer, e.event, e.token_s) for e in w.check(1.1)] == [(1, "crashed", 0.0)]
     assert [e.event for e in w.events] == ["frozen", "frozen", "back", "crashed"]
+
+
+def test_a_listener_that_did_not_look_for_a_while_restarts_every_clock():
+    w = _watch()
+    w.heard(1, 0.1)
+    w.heard(2, 0.1)
+    assert w.check(0.2) == []
+    assert w.check(0.9) == [] and not w.lost(1)  # nobody heard for 0.8 s, but nobody looked for 0.7 s
+    assert w.check(1.3) == []  # 0.4 s since the restart
+    assert [(e.peer, e.event, round(e.silent_s, 9)) for e in w.check(1.45)] == [(1, "frozen", 0.55), (2, "frozen", 0.55)]
+
+
+def test_corroborated_freezes_need_another_peer_heard():
+    w = PeerWatch([1, 2, 3], PERIOD, 0.5, corroborate=True)
+    w.start(0.0)
+    for t in np.arange(0.1, 0.55, 0.1):
+        assert w.check(t) == []
+    assert w.check(0.6) == [] and not any(w.lost(p) for p in (1, 2, 3))  # all silent together: the listener's stall
+    w.heard(3, 0.65)
+    assert [(e.peer, e.event) for e in w.check(0.7)] == [(1, "frozen"), (2, "frozen")]  # 3 speaks, 1 and 2 do not
 
 
 def test_nobody_is_lost_before_the_watch_starts():

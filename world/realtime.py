@@ -233,7 +233,7 @@ def run_realtime_world(
     world = WorldModel(world_scenario)
     recorder = Recorder(world, out)
     hold = CommandHold(placeholder_commands(scenario), rates.watchdog_s)
-    box = _Inbox(n, codec, hold, PeerWatch(agent_ids, 1.0 / rates.control_hz, rates.silence_s))
+    box = _Inbox(n, codec, hold, PeerWatch(agent_ids, 1.0 / rates.control_hz, rates.silence_s, corroborate=True))
     # The fault plan judges the command receivers in wall-clock time (agent.rtfaults).
     faults = WorldFaults(scenario.faults, scenario.seed, run_id, n, scenario.n_estimates, transport)
     transport = faults.transport
