@@ -62,7 +62,7 @@ REALTIME_HZ = 20.0  # agents' control rate of the realtime measurement
 # each agent is sent its measurement at its control rate (realtime.sense_hz): a robot that
 # samples its sensors when it steps needs no more
 REALTIME_SENSE_HZ = REALTIME_HZ
-REALTIME_NS = (5, 10, 20, 30, 50)
+REALTIME_NS = (5, 10, 20, 30, 40, 50)
 REALTIME_S = 3.0  # wall seconds of each realtime run (after readiness)
 REALTIME_MISSED_LIMIT = 0.01  # a realtime run passes with fewer missed deadlines than this share
 REALTIME_NOT_RUN = "not measured"
@@ -795,7 +795,7 @@ def bench(
     ] = DEFAULT_ATTEMPTS,
     realtime_n: Annotated[
         Optional[list[int]],
-        typer.Option("--realtime-n", help="agent counts of the realtime runs (repeatable; default 5, 10, 20, 30, 50; 5 with --quick)"),
+        typer.Option("--realtime-n", help="agent counts of the realtime runs (repeatable; default 5, 10, 20, 30, 40, 50; 5 with --quick)"),
     ] = None,
     no_realtime: Annotated[bool, typer.Option("--no-realtime", help="skip the realtime runs")] = False,
     realtime_seconds: Annotated[
