@@ -701,11 +701,11 @@ def realtime_table(result: dict) -> Table:
     rt = result["realtime"]
     table = Table(
         title=(
-            f"realtime: agents at {rt['control_hz']:g} Hz, world at {rt['world_hz']:g} Hz, "
-            f"measurements at {rt.get('sense_hz') or rt['world_hz']:g} Hz, {rt['seconds']:g} s each; "
+            f"realtime: agents at {rt['control_hz']:g} Hz, world at {rt['world_hz']:g} Hz, {rt['seconds']:g} s each; "
             f"largest N under {rt['missed_limit']:.0%} missed deadlines: {rt['largest_n_at_20hz_under_1pct_missed']}"
         ),
-        caption="missed: control slots without a step of their own (the agents' REPORTs), of all agents' slots",
+        caption=f"measurements at {rt.get('sense_hz') or rt['world_hz']:g} Hz; missed: control slots without a step "
+        "of their own (the agents' REPORTs), of all agents' slots",
     )
     for header in ("N", "missed", "worst agent", "halts", "world late", "ready s", "step CPU us", "agent CPU us/step"):
         table.add_column(header, justify="right")
