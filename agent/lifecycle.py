@@ -7,6 +7,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
 # Handshake messages and lockstep repeats are sent again at intervals that double from their
@@ -26,8 +27,12 @@ def end_on_signals() -> None:
 
 
 def die_with_parent(parent_pid: int | None) -> None:
-    """Ask Linux to SIGTERM this process when its launcher dies (no orphans, even after
-    kill -9 of the launcher). No-op elsewhere, or when ``parent_pid`` is None."""
+    """Ask Linux to SIGTERM this process when its parent dies (no orphans, even after
+    kill -9 of the launcher). No-op elsewhere, or when ``parent_pid`` is None.
+
+    ``parent_pid`` (the launcher) is this process's parent, or its parent's parent for a
+    process forked by a zygote (:mod:`agent.zygote`): that one dies with its zygote, which
+    dies with the launcher. Exits at once when ``parent_pid`` is no longer either."""
     if parent_pid is None or not sys.platform.startswith("linux"):
         return
     try:
@@ -35,26 +40,53 @@ def die_with_parent(parent_pid: int | None) -> None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):
         return
-    if os.getppid() != parent_pid:  # the launcher died before prctl took effect
+    parent = os.getppid()
+    if parent_pid not in (parent, _parent_of(parent)):  # it died before prctl took effect
         raise SystemExit(1)
+
+
+def _parent_of(pid: int) -> int | None:
+    """The parent pid of process ``pid`` (from /proc); None when it cannot be read."""
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def exit_text(rc: int) -> str:
+    """How a process ended, from its :attr:`subprocess.Popen.returncode`."""
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with code {rc}"
 
 
 def process_usage() -> dict:
     """This process's resource use so far: peak and current resident memory (kB, from
-    /proc/self/status; None where there is no procfs) and CPU seconds of all its threads
-    (``cpu_s``) and of the calling thread alone (``thread_cpu_s``)."""
-    fields = {"VmHWM": "vm_hwm_kb", "VmRSS": "vm_rss_kb"}
-    memory = dict.fromkeys(fields.values())
-    try:
-        with open("/proc/self/status") as status:
-            for line in status:
-                name, _, value = line.partition(":")
-                if name in fields:
-                    memory[fields[name]] = int(value.split()[0])
-    except (OSError, ValueError):
-        pass
+    /proc/self/status), its proportional share of resident memory (``pss_kb``: pages shared
+    with other processes, e.g. a zygote's, count divided by their sharers; from
+    /proc/self/smaps_rollup), None where there is no procfs; and CPU seconds of all its
+    threads (``cpu_s``) and of the calling thread alone (``thread_cpu_s``)."""
+    memory = _proc_fields("/proc/self/status", {"VmHWM": "vm_hwm_kb", "VmRSS": "vm_rss_kb"})
+    memory |= _proc_fields("/proc/self/smaps_rollup", {"Pss": "pss_kb"})
     process, thread = cpu_times()
     return {**memory, "cpu_s": process, "thread_cpu_s": thread}
+
+
+def _proc_fields(path: str, fields: dict[str, str]) -> dict:
+    """``fields`` (name in the file -> key) of a procfs ``Name: value kB`` file, kB."""
+    found = dict.fromkeys(fields.values())
+    try:
+        with open(path) as lines:
+            for line in lines:
+                name, _, value = line.partition(":")
+                if name in fields:
+                    found[fields[name]] = int(value.split()[0])
+    except (OSError, ValueError, IndexError):
+        pass
+    return found
 
 
 def cpu_times() -> tuple[float, float]:

@@ -12,7 +12,8 @@ from world.scenario import Scenario, _replace, load_scenario
 
 def project_processes(parent: int | None = None) -> list[str]:
     """``"pid: command line"`` of live processes started with ``--parent-pid parent``
-    (default: this test session), i.e. the children of a launcher that is still counted."""
+    (default: this test session), i.e. the children of a launcher that is still counted.
+    Agents forked by a zygote carry the zygote's command line (see :func:`pid_of`)."""
     wanted = [str(os.getpid() if parent is None else parent)]
     found = []
     for entry in Path("/proc").iterdir():
@@ -31,6 +32,24 @@ def project_processes(parent: int | None = None) -> list[str]:
 def children_of(parent: int) -> list[int]:
     """Pids of the live processes a launcher with pid ``parent`` started."""
     return [int(line.split(":", 1)[0]) for line in project_processes(parent)]
+
+
+def role_of(pid: int) -> str | None:
+    """The role (``world``, ``zygote``, ``agent I``) of a launcher's child, from the log its
+    stderr goes to (``logs/agent_I.log``); None when that cannot be read."""
+    try:
+        log = Path(os.readlink(f"/proc/{pid}/fd/2"))
+    except OSError:
+        return None
+    return log.stem.replace("_", " ") if log.suffix == ".log" else None
+
+
+def pid_of(role: str, parent: int | None = None) -> int:
+    """The pid of the live child ``role`` (see :func:`role_of`) of launcher ``parent``
+    (default: this test session)."""
+    found = [pid for pid in children_of(os.getpid() if parent is None else parent) if role_of(pid) == role]
+    assert found, f"no {role} running"
+    return found[0]
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -81,7 +81,7 @@ def test_ctrl_c_ends_every_process(tmp_path):
     try:
         # wait (bounded) until the world and all five agents exist, then interrupt
         deadline = time.monotonic() + 60
-        while len(children_of(proc.pid)) < 6:
+        while len(children_of(proc.pid)) < 7:  # the world, the zygote and the agents it forked
             assert time.monotonic() < deadline, "the run never started its processes"
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.05)

@@ -15,7 +15,7 @@ import pytest
 
 from agent.heartbeat import GONE_AFTER_S, SLOW_FACTOR, WAKE_SEEN_S, Heartbeat, Liveness, running_here
 from agent.inbox import TickInputs, without_lost
-from tests.conftest import project_processes, shortened
+from tests.conftest import pid_of, project_processes, shortened
 from tests.test_launcher import EXACT
 from tools.launcher import launch_run
 from tools.reference import run_reference
@@ -262,9 +262,9 @@ def test_a_lost_neighbour_leaves_every_sum_from_the_tick_after_its_loss():
 
 def _signal_agent(i: int, sig: int) -> float:
     """Send ``sig`` to agent i of the running launch; returns the Unix time just before."""
-    victim = next(p for p in project_processes() if f"agent_{i}.json" in p)
+    victim = pid_of(f"agent {i}")
     at = time.time()
-    os.kill(int(victim.split(":")[0]), sig)
+    os.kill(victim, sig)
     return at
 
 

@@ -6,7 +6,7 @@ import signal
 
 import numpy as np
 
-from tests.conftest import project_processes, shortened
+from tests.conftest import pid_of, project_processes, shortened
 from tools.launcher import _ephemeral_start, free_port, launch_run
 from tools.reference import run_reference
 from world.scenario import parse_scenario, scenario_to_toml
@@ -99,8 +99,7 @@ def test_a_killed_agent_fails_the_run_and_nothing_is_left(paper, tmp_path):
 
     def on_status(status):
         if status["tick"] > 50 and not killed:
-            victim = next(p for p in project_processes() if "agent_3.json" in p)
-            pid = int(victim.split(":")[0])
+            pid = pid_of("agent 3")
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
@@ -176,7 +175,7 @@ def test_sigterm_to_the_launcher_leaves_nothing(tmp_path):
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.05)
         kids = children_of(proc.pid)
-        assert len(kids) == 6
+        assert len(kids) == 7  # the world, the zygote and the five agents it forked
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
     finally:

@@ -20,7 +20,7 @@ import pytest
 from agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
 from agent.step import agent_step, initial_state, rejoined_state
 from agent.wire import Sensing
-from tests.conftest import project_processes, shortened
+from tests.conftest import pid_of, project_processes, shortened
 from tests.deploy_procs import end_all, log_tail, spawn
 from tools.cli import _liveness_summary, console
 from tools.launcher import launch_run
@@ -147,14 +147,7 @@ class _Run:
         """The pid of the run's ``world`` or ``agent I`` (the launcher's children carry
         --parent-pid of this process)."""
         assert self.going.wait(60), "the run never started: " + log_tail(self.out / "logs")
-        for line in project_processes():
-            pid, cmd = line.split(":", 1)
-            words = cmd.split()
-            module = words[words.index("-m") + 1]
-            name = module if module == "world" else f"agent {Path(words[words.index('--config') + 1]).stem[6:]}"
-            if name == role:
-                return int(pid)
-        raise AssertionError(f"no {role} running")
+        return pid_of(role)
 
     def wait_until(self, t: float, timeout_s: float = 60.0) -> None:
         """Until the world's STATUS says run time ``t`` s was reached."""

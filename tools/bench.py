@@ -7,8 +7,9 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
   (:mod:`tools.ceiling`);
 - real: ``zflock run`` in lockstep (:func:`tools.launcher.launch_run`); ticks/s from the
   run's metrics.json, the time from the launch to proven readiness from the world's clock
-  reading at readiness, each agent's peak RSS (VmHWM) from the summary it prints while
-  still alive;
+  reading at readiness, each agent's peak RSS (VmHWM) and its PSS (proportional share of
+  resident memory: the pages forked agents share with their zygote count divided among
+  their sharers) from the summary it prints while still alive;
 - reference: the in-process reference (:func:`tools.reference.run_reference`), and the
   vectorised one (:func:`tools.vectorised.run_vectorised`).
 
@@ -226,6 +227,12 @@ def _peak_rss_mb(summaries: list[dict]) -> list[float]:
     return [s["usage"]["vm_hwm_kb"] / 1024.0 for s in summaries if s.get("usage", {}).get("vm_hwm_kb")]
 
 
+def _pss_mb(summaries: list[dict]) -> dict | None:
+    """Median and max of the agents' PSS, MB; None where the kernel does not report it."""
+    pss = [s["usage"]["pss_kb"] / 1024.0 for s in summaries if (s.get("usage") or {}).get("pss_kb")]
+    return {"median": statistics.median(pss), "max": max(pss)} if pss else None
+
+
 def _cpu_per_tick(world: dict, agents: list[dict], ticks: int, loop_wall_s: float) -> dict:
     """Lockstep-loop CPU per tick, ms: the world, the median agent, every process together
     (``process`` = all threads; ``main_thread`` = the loop's own thread), and the share of
@@ -259,6 +266,7 @@ def ceiling_once(scenario, source: Path, folder: Path) -> dict:
         "loop_wall_s": r["loop_wall_s"],
         "wall_s": r["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
+        "agent_pss_mb": _pss_mb(r["agents"]),
         "cpu_per_tick": _cpu_per_tick(
             r["loop_cpu_s"], [a["lockstep_cpu_s"] for a in r["agents"]], scenario.ticks, r["loop_wall_s"]
         ),
@@ -270,11 +278,11 @@ def ceiling_once(scenario, source: Path, folder: Path) -> dict:
     }
 
 
-def real_once(scenario, source: Path, folder: Path, python: str = sys.executable) -> dict:
+def real_once(scenario, source: Path, folder: Path, python: str = sys.executable, fork_agents: bool = True) -> dict:
     from tools.launcher import launch_run
 
     launched = time.time()
-    result = launch_run(scenario, str(source), folder, python=python)
+    result = launch_run(scenario, str(source), folder, python=python, fork_agents=fork_agents)
     if not result.ok:
         raise BenchError(f"run {folder}: {result.failure} (logs: {folder / 'logs'})")
     m = result.metrics
@@ -289,6 +297,7 @@ def real_once(scenario, source: Path, folder: Path, python: str = sys.executable
         "loop_wall_s": m["loop_wall_s"],
         "wall_s": m["wall_s"],
         "agent_peak_rss_mb": {"median": statistics.median(rss), "max": max(rss)},
+        "agent_pss_mb": _pss_mb(summaries),
         "cpu_per_tick": _cpu_per_tick(
             m["loop_cpu_s"], [a["lockstep_cpu_s"] for a in summaries], scenario.ticks, m["loop_wall_s"]
         ),
@@ -401,7 +410,8 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
         f'exec {py} "$@"\n'
     )
     wrapper.chmod(0o755)
-    run = real_once(scenario, source, folder / "run", python=str(wrapper))
+    # the wrapper is one agent's interpreter: that agent is started by it, not forked
+    run = real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
     stats = pstats.Stats(str(stats_path))
     ticks = scenario.ticks
     total = stats.total_tt
@@ -460,6 +470,8 @@ def _summary(runs: list[dict]) -> dict:
             "median": _median([r["agent_peak_rss_mb"]["median"] for r in runs]),
             "max": max(r["agent_peak_rss_mb"]["max"] for r in runs),
         }
+        pss = [r["agent_pss_mb"]["median"] for r in runs if r.get("agent_pss_mb")]
+        out["agent_pss_mb"] = {"median": _median(pss)} if pss else None
         out["cpu_per_tick"] = {key: _median([r["cpu_per_tick"][key] for r in runs]) for key in runs[0]["cpu_per_tick"]}
     out["runs"] = runs
     return out
@@ -579,6 +591,7 @@ def run_bench(
                     "startup_to_ready_s": real["launch_to_ready_s"],
                     "world_ready_s": real["ready_s"],
                     "agent_peak_rss_mb": real["agent_peak_rss_mb"]["max"],
+                    "agent_pss_mb": real["agent_pss_mb"]["median"] if real.get("agent_pss_mb") else None,
                     "realtime_20hz": (
                         f"{realtime_by_n[n]['missed_share']:.1%} missed" if n in realtime_by_n else REALTIME_NOT_RUN
                     ),
@@ -669,7 +682,7 @@ def bench_table(result: dict) -> Table:
     )
     for header in (
         "N", "edges", "ticks", "ceiling\nticks/s", "real\nticks/s", "real/\nceiling", "reference\nticks/s",
-        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent RSS\npeak MB", "ready s\nfrom launch", "realtime\n20 Hz",
+        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent MB\npeak RSS / PSS", "ready s\nfrom launch", "realtime\n20 Hz",
     ):
         table.add_column(header, justify="right")
     for r in result["results"]:
@@ -684,7 +697,7 @@ def bench_table(result: dict) -> Table:
             f"{r['reference']['ticks_per_s']:.0f}",
             f"{r['vectorised']['ticks_per_s']:.0f}",
             f"{step['median_us']:.0f} / {step['p99_us']:.0f}",
-            f"{r['agent_peak_rss_mb']:.1f}",
+            f"{r['agent_peak_rss_mb']:.1f} / " + ("-" if r.get("agent_pss_mb") is None else f"{r['agent_pss_mb']:.1f}"),
             f"{r['startup_to_ready_s']:.2f}",
             r["realtime_20hz"],
         )

@@ -13,7 +13,8 @@ proven with the same HELLO / PROBE / READY handshake as a real run; agents annou
 themselves with liveliness tokens and the world leaves last, as in a real run.
 
 ``python -m tools.ceiling world|agent ...`` are the two processes; :func:`run_ceiling`
-starts and supervises them (every process ends, also on failure).
+starts and supervises them (every process ends, also on failure). As in a real run, the
+agents are forked by a zygote (:mod:`agent.zygote`) that has imported this module once.
 """
 
 from __future__ import annotations
@@ -29,9 +30,14 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import zenoh
 
-from agent.lifecycle import RETRY_CAP_S, cpu_since, cpu_times
+from agent.config import AgentConfig
+from agent.lifecycle import RETRY_CAP_S, cpu_since, cpu_times, die_with_parent, end_on_signals, process_usage
+from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
+from agent.zygote import Zygote, ZygoteError
+from world.scenario import load_scenario
 
 RETRY_S = 0.02
 READY_TIMEOUT_S = 60.0
@@ -261,13 +267,6 @@ def ceiling_agent(cfg, transport) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import zenoh
-
-    from agent.config import AgentConfig
-    from agent.lifecycle import die_with_parent, end_on_signals, process_usage
-    from agent.transport import ZenohTransport, zenoh_config
-    from world.scenario import load_scenario
-
     parser = argparse.ArgumentParser(prog="python -m tools.ceiling", description="one process of a bare-ceiling run")
     parser.add_argument("role", choices=["world", "agent"])
     parser.add_argument("--scenario", help="world: scenario file")
@@ -319,17 +318,21 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
     world_ep = f"tcp/127.0.0.1:{free_port()}"
     me = str(os.getpid())
     children: list[Child] = []
+    zygote: Zygote | None = None
 
     def spawn(role: str, args: list[str]) -> Child:
         name = role.replace(" ", "_")
         log = logs / f"{name}.log"
-        with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
-            popen = subprocess.Popen(
-                [python, "-m", "tools.ceiling", *args, "--parent-pid", me],
-                stdout=stdout,
-                stderr=err,
-                start_new_session=True,
-            )
+        if zygote is not None:
+            popen = zygote.spawn("tools.ceiling", [*args, "--parent-pid", me], logs / f"{name}.out", log, role)
+        else:
+            with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
+                popen = subprocess.Popen(
+                    [python, "-m", "tools.ceiling", *args, "--parent-pid", me],
+                    stdout=stdout,
+                    stderr=err,
+                    start_new_session=True,
+                )
         children.append(Child(role, popen, log))
         return children[-1]
 
@@ -340,16 +343,21 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
             ["world", "--scenario", scenario_source, "--run-id", run_id, "--out", str(out / "metrics.json"),
              "--listen", world_ep],
         )
+        zygote = Zygote(["tools.ceiling"], logs / "zygote.log", python=python)
         for i in range(1, scenario.n + 1):
             cfg_path = out / f"agent_{i}.json"
             scenario.agent_config(i, run_id).save(cfg_path)
             spawn(f"agent {i}", ["agent", "--config", str(cfg_path), "--connect", world_ep,
                                  "--listen", "tcp/127.0.0.1:0"])
         failure = _supervise(children, world)
+    except ZygoteError as exc:
+        failure = str(exc)
     except KeyboardInterrupt:
         failure = "interrupted"
     finally:
         _end_all(children)
+        if zygote is not None:
+            zygote.close()
     if failure:
         raise CeilingError(f"ceiling run {out}: {failure}")
     result = json.loads((out / "metrics.json").read_text())

@@ -1,9 +1,12 @@
 """Start a run as separate OS processes (one world, one per agent) and supervise them.
 
-Every child runs in its own process group (a terminal Ctrl-C reaches only the launcher,
-which then ends the children in order) and is told to die with the launcher (Linux
-PDEATHSIG), so no process outlives a run: not at the end, not on Ctrl-C, not when a child
-fails, not when the launcher itself is killed.
+The world is started as ``python -m world``; the agents are forked, one process each, by a
+zygote (:mod:`agent.zygote`) that has imported the agent once, so that they start in ms
+instead of each spending a fraction of a second of CPU on imports. Every child runs in its
+own process group (a terminal Ctrl-C reaches only the launcher, which then ends the children
+in order) and is told to die with the launcher (Linux PDEATHSIG; a forked agent dies with
+the zygote, which dies with the launcher), so no process outlives a run: not at the end, not
+on Ctrl-C, not when a child fails, not when the launcher itself is killed.
 """
 
 from __future__ import annotations
@@ -24,9 +27,11 @@ from typing import Callable
 import zenoh
 
 from agent.faults import plan_to_toml
+from agent.lifecycle import exit_text
 from agent.realtime import WORLD_GONE_EXIT_S
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
+from agent.zygote import Forked, Zygote, ZygoteError
 from world.realtime import realtime_agent_config
 from world.scenario import Scenario
 
@@ -40,7 +45,7 @@ NOTICE_S = 5.0  # after the world failed: how long its agents have to notice and
 @dataclass
 class Child:
     role: str
-    popen: subprocess.Popen
+    popen: subprocess.Popen | Forked
     log: Path
 
     def last_error_line(self) -> str:
@@ -103,6 +108,7 @@ def launch_run(
     world_listen: tuple[str, ...] = (),
     agent_connect: dict[int, str] | None = None,
     tracker: bool = False,
+    fork_agents: bool = True,
 ) -> RunResult:
     """Run ``scenario`` distributed on loopback; returns when every process has ended.
 
@@ -114,6 +120,8 @@ def launch_run(
     ``world_listen`` adds endpoints the world listens on; an agent in ``agent_connect``
     (id -> endpoint) runs as a Zenoh client connected only to that endpoint (e.g. a
     ``zflock proxy`` in front of a world UDP listener), so all its traffic takes that path.
+    ``python`` runs the world and the zygote that forks the agents; with ``fork_agents``
+    False, each agent is a ``python -m agent`` of its own instead (e.g. under a profiler).
     """
     if tracker:
         scenario = scenario.with_clock("realtime")
@@ -127,14 +135,18 @@ def launch_run(
     me = str(os.getpid())
     start = time.perf_counter()
     children: list[Child] = []
+    zygote: Zygote | None = None
 
     def spawn(role: str, args: list[str]) -> Child:
         name = role.replace(" ", "_")
         log = logs / f"{name}.log"
-        with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
-            popen = subprocess.Popen(
-                [python, *args, "--parent-pid", me], stdout=stdout, stderr=err, start_new_session=True
-            )
+        if zygote is not None and args[:2] == ["-m", "agent"]:
+            popen = zygote.spawn("agent.__main__", [*args[2:], "--parent-pid", me], logs / f"{name}.out", log, role)
+        else:
+            with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
+                popen = subprocess.Popen(
+                    [python, *args, "--parent-pid", me], stdout=stdout, stderr=err, start_new_session=True
+                )
         child = Child(role, popen, log)
         children.append(child)
         return child
@@ -157,7 +169,12 @@ def launch_run(
              "--run-id", run_id, "--listen", world_ep, *[a for ep in world_listen for a in ("--listen", ep)],
              "--clock", scenario.clock, *fault_args] + (["--tracker"] if tracker else []),
         )
+        # started while the world starts; it serves the run until the end, like a router
         servers = []
+        if fork_agents:
+            zygote = Zygote(["agent.__main__"], logs / "zygote.log", python=python)
+            children.append(Child("zygote", zygote.popen, zygote.log))
+            servers.append(children[-1])
         if tracker:
             servers.append(spawn("pose feed", ["-m", "world.tracker", "--scenario", scenario_source, "--seed",
                                                str(scenario.seed), "--run-id", run_id, "--connect", world_ep]))
@@ -183,12 +200,18 @@ def launch_run(
                                  tolerate_agent_loss=scenario.liveness.on_agent_loss == "continue")
             if realtime and world.popen.poll() not in (None, 0):
                 _let_agents_leave(children, servers, exits)
+    except ZygoteError as exc:
+        failure = str(exc)
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C): every process of the run was ended"
     finally:
-        _end_all(children)
+        # the zygote last: it reports how its children ended
+        _end_all([c for c in children if zygote is None or c.popen is not zygote.popen])
+        if zygote is not None:
+            zygote.close()
     wall = time.perf_counter() - start
-    return _finish(out, scenario, children, failure, wall, exits)
+    usage = {"zygote": zygote.usage["cpu_s"]} if zygote is not None and zygote.usage else {}
+    return _finish(out, scenario, children, failure, wall, exits, usage)
 
 
 def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), exits=None,
@@ -279,15 +302,6 @@ def _let_agents_leave(children: list[Child], servers, exits: list[dict]) -> None
             exits.append(_exit_record(c) | {"after_world_loss": True})
 
 
-def exit_text(rc: int) -> str:
-    if rc < 0:
-        try:
-            return f"was killed by {signal.Signals(-rc).name}"
-        except ValueError:
-            return f"was killed by signal {-rc}"
-    return f"exited with code {rc}"
-
-
 def _reported_lost(world: Child) -> set[str]:
     """The agents the world's metrics.json (next to its log folder) records as lost."""
     try:
@@ -343,11 +357,13 @@ def _signal_group(popen: subprocess.Popen, sig: int) -> None:
 
 
 def _finish(
-    out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float, exits: list[dict] = ()
+    out: Path, scenario: Scenario, children: list[Child], failure: str, wall: float, exits: list[dict] = (),
+    cpu_s: dict[str, float] | None = None,
 ) -> RunResult:
+    """Complete metrics.json; ``cpu_s`` adds CPU seconds of roles that print no summary."""
     path = out / "metrics.json"
     metrics = json.loads(path.read_text()) if path.exists() else {"scenario": scenario.name}
-    cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p}
+    cpu = {p["role"]: p["cpu_s"] for p in metrics.get("processes", []) if "cpu_s" in p} | (cpu_s or {})
     summaries = _agent_summaries(out, children)
     cpu.update({role: s["cpu_s"] for role, s in summaries.items()})
     rejected = {"world": metrics.get("rejected_messages", {})} | {role: s["rejected"] for role, s in summaries.items()}
