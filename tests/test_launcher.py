@@ -46,9 +46,10 @@ def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):
     m = json.loads((tmp_path / "dist" / "metrics.json").read_text())
     assert m["ticks"] == paper.ticks and m["status"] == "ok"
     roles = {p["role"] for p in m["processes"]}
-    assert roles == {"launcher", "world"} | {f"agent {i}" for i in range(1, 6)}
-    assert len({p["pid"] for p in m["processes"]}) == 7
+    assert roles == {"launcher", "world", "zygote"} | {f"agent {i}" for i in range(1, 6)}
+    assert len({p["pid"] for p in m["processes"]}) == 8  # the agents are forked, each its own process
     assert all(p["exit_code"] == 0 for p in m["processes"])
+    assert next(p for p in m["processes"] if p["role"] == "zygote")["cpu_s"] > 0
     # locality: each agent received exactly its own sensing key and its neighbours' estimates
     prefix = f"zflock/{m['run_id']}"
     for i in range(1, paper.n + 1):
