@@ -21,26 +21,22 @@ When its stdin closes or it gets SIGTERM, the zygote ends its children (SIGTERM,
 
 from __future__ import annotations
 
+import argparse
+import ctypes
+import importlib
+import json
 import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from pathlib import Path
 
-# before numpy is imported: an OpenBLAS thread pool would not survive a fork
-os.environ["OPENBLAS_NUM_THREADS"] = "1"
-
-import argparse  # noqa: E402
-import ctypes  # noqa: E402
-import importlib  # noqa: E402
-import json  # noqa: E402
-import select  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
-from collections import deque  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from agent.lifecycle import die_with_parent, end_on_signals, exit_text, process_usage  # noqa: E402
+from agent.lifecycle import die_with_parent, end_on_signals, exit_text, process_usage
 
 TERM_GRACE_S = 3.0
 SPAWN_TIMEOUT_S = 60.0  # the first answer waits for the zygote's imports, on a loaded host
@@ -257,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
+    # before the entry modules import numpy: a BLAS thread pool would not survive a fork
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
     entries = {}
     for name in args.modules:
         try:

@@ -66,6 +66,8 @@ def test_a_child_is_its_own_process_in_its_own_session_with_its_own_logs(zygote,
     assert info["argv"] == ["info"] and info["stdin"] == os.devnull
     # forked from a single-threaded process (no BLAS or Zenoh thread) after the agent's imports
     assert info["threads"] == 1 and info["openblas_threads"] == "1"
+    # its proportional share of memory is less than what it has resident: pages shared with the zygote
+    assert 0 < info["usage"]["pss_kb"] < info["usage"]["vm_rss_kb"]
     assert (tmp_path / "info.log").read_text() == "to stderr\n"
     assert json.loads((tmp_path / "info_again.out").read_text())["argv"] == ["info", "again"]
 

@@ -12,6 +12,8 @@ import os
 import signal
 import sys
 
+from agent.lifecycle import process_usage
+
 
 def main(argv: list[str]) -> int:
     what, *rest = argv
@@ -20,7 +22,7 @@ def main(argv: list[str]) -> int:
             "pid": os.getpid(), "ppid": os.getppid(), "sid": os.getsid(0), "pgid": os.getpgid(0),
             "argv": sys.argv[1:], "threads": len(os.listdir("/proc/self/task")),
             "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-            "stdin": os.readlink("/proc/self/fd/0"),
+            "stdin": os.readlink("/proc/self/fd/0"), "usage": process_usage(),
         }))
         print("to stderr", file=sys.stderr)
         return 0
