@@ -64,6 +64,7 @@ def test_a_child_is_its_own_process_in_its_own_session_with_its_own_logs(zygote,
     assert a.pid != zygote.popen.pid and info["ppid"] == zygote.popen.pid
     assert info["sid"] == info["pgid"] == a.pid  # setsid: os.killpg(pid, sig) reaches it alone
     assert info["argv"] == ["info"] and info["stdin"] == os.devnull
+    assert info["comm"] == "info"  # the name in the request: ps -o comm shows the role
     # forked from a single-threaded process (no BLAS or Zenoh thread) after the agent's imports
     assert info["threads"] == 1 and info["openblas_threads"] == "1"
     # its proportional share of memory is less than what it has resident: pages shared with the zygote

@@ -23,6 +23,7 @@ def main(argv: list[str]) -> int:
             "argv": sys.argv[1:], "threads": len(os.listdir("/proc/self/task")),
             "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
             "stdin": os.readlink("/proc/self/fd/0"), "usage": process_usage(),
+            "comm": open("/proc/self/comm").read().strip(),
         }))
         print("to stderr", file=sys.stderr)
         return 0
