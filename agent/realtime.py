@@ -12,7 +12,10 @@ first measurement. Each step's timing goes to the world (TIMING on the command k
 lateness, compute time, the world tick of the measurement used and the age of every
 neighbour message used, in batches of about 0.5 s); after STOP the agent sends its totals
 (REPORT: the control step's CPU time, the whole process's CPU time per step, peak RSS,
-missed deadlines, halts).
+missed deadlines, halts). A missed deadline is a control slot that went by without a step of
+its own while the run went on; slots missed while the agent held the world's last
+measurement (the world had ended, or was within one measurement period of its end) are
+reported apart, as ``missed_after_end``.
 
 Ages are counted in world ticks, the one clock every host shares in a run: the age of
 neighbour j's message is the tick of the measurement this step used minus the tick of the
@@ -293,7 +296,10 @@ def run_realtime_agent(
     # --- the loop ---------------------------------------------------------------------
     period = cfg.dt
     batch = _TimingBatch(me, len(neighbours), max(1, round(TIMING_BATCH_S / period)))
-    missed = halts = 0
+    halts = 0
+    # (tick of the newest measurement held, slots skipped) of every overrun: the ones while
+    # the agent held the run's last measurement come after the world's end (see below)
+    overruns: list[tuple[int, int]] = []
     step_cpu = 0.0
     cpu_start = time.process_time()
     next_deadline = time.monotonic()
@@ -347,11 +353,14 @@ def run_realtime_agent(
             # Overran: skip the slots already gone instead of bursting to catch up, as a
             # robot's loop does; each skipped slot is a missed deadline.
             skipped = math.floor(behind / period) + 1
-            missed += skipped
+            held, _ = body.newest()
+            overruns.append((-1 if held is None else held.tick, skipped))
             next_deadline += skipped * period
 
     cpu = time.process_time() - cpu_start
     body.halt()
+    final, _ = body.newest()
+    missed, missed_after_end = split_overruns(overruns, final.tick if report.stop_reason and final else None)
     if batch.rows:
         send_command(codec.timing(batch.flush()))
     report.steps = step
@@ -359,6 +368,7 @@ def run_realtime_agent(
         "steps": step,
         "halts": halts,
         "missed_deadlines": missed,
+        "missed_after_end": missed_after_end,
         "rate_hz": 1.0 / period,
         "process_cpu_per_step_us": 1e6 * cpu / max(step, 1),
         "step_cpu_us": 1e6 * step_cpu / max(step - halts, 1),
@@ -368,6 +378,21 @@ def run_realtime_agent(
     }
     send_command(codec.report(me, report.totals))
     return report
+
+
+def split_overruns(overruns: list[tuple[int, int]], last_tick: int | None) -> tuple[int, int]:
+    """``(missed during the run, missed after its end)`` of a loop's overruns.
+
+    ``overruns`` holds, per overrun, the world tick of the newest measurement the agent held
+    and the control slots skipped; ``last_tick`` is the tick of the run's last measurement
+    (None when the run did not end normally: then every slot counts). Slots skipped while the
+    agent held the last measurement are not control deadlines of the run: the world had
+    stopped, or was within one measurement period of it, and the end of every process of
+    the run (on a few cores) is what delayed those wake-ups.
+    """
+    total = sum(n for _, n in overruns)
+    after = 0 if last_tick is None else sum(n for tick, n in overruns if tick >= last_tick)
+    return total - after, after
 
 
 def _neighbour_arrays(cfg: AgentConfig, received: list[Estimate | None]) -> tuple[np.ndarray, np.ndarray]:

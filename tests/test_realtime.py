@@ -149,3 +149,12 @@ def test_target_interception_runs_under_the_realtime_clock(tmp_path):
     assert result.metrics["rejected_messages"]["total"] == {}  # two observers on every message
     errors = np.abs(np.load(tmp_path / "run" / "series.npz")["distance_errors"]).max(axis=1)
     assert errors[-1] < 0.3 * errors[0], f"no convergence: {errors[0]:.4f} m -> {errors[-1]:.4f} m"
+
+
+def test_overruns_while_the_last_measurement_is_held_count_after_the_end():
+    from agent.realtime import split_overruns
+
+    overruns = [(40, 1), (295, 2), (300, 3), (300, 1)]  # (tick held, slots skipped)
+    assert split_overruns(overruns, 300) == (3, 4)
+    assert split_overruns(overruns, None) == (7, 0)  # a run that did not end: all count
+    assert split_overruns([], 300) == (0, 0)

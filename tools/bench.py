@@ -369,6 +369,8 @@ def realtime_once(scenario, source: Path, folder: Path) -> dict:
         "agent_steps": steps,
         "missed_deadlines": missed,
         "missed_share": missed / max(1, steps + missed),
+        # slots gone by while the agents held the world's last measurement (the run's end)
+        "missed_after_end": sum(a.get("missed_after_end", 0) for a in agents),
         "worst_agent_missed_share": max(shares),
         "halts": sum(a["halts"] for a in agents),
         "world_steps": rt["world"]["steps"],

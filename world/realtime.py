@@ -460,6 +460,7 @@ def realtime_section(
             "period_max_s": float(period.max()) if period.size else None,
             # The agent's own count when its REPORT arrived (it also counts skipped slots).
             "missed_deadlines": report["missed_deadlines"] if report else int((cat["late_s"] > control_dt).sum()),
+            "missed_after_end": report.get("missed_after_end", 0) if report else 0,
             "neighbour_age_s": _stats(ages.ravel()),
             "command_age_s": _stats(age_cmd[age_cmd >= 0] * world_dt),
             "watchdog_stops": int(watchdog_stops[i - 1]),
