@@ -154,7 +154,9 @@ class PeerWatch:
             return math.inf
         due = [self.last[p] + self.frozen_after_s for p, s in self.state.items() if s == "alive"]
         due += [self.last[p] + self.crash_after_s for p in self.dropped if self.state[p] != "crashed"]
-        return max(now, min(due, default=math.inf))
+        # a listener that looks at least this often never takes itself for stalled
+        due.append(self._looked + self.frozen_after_s / 2)
+        return max(now, min(due))
 
     def lost(self, peer: int) -> bool:
         return self.state[peer] != "alive"

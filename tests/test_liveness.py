@@ -49,7 +49,9 @@ def test_a_dropped_token_is_a_crash_only_once_the_peer_is_also_silent():
     (e,) = w.check(1.3)  # silent for 0.2 s > 1.2 periods: the drop is a crash at once
     assert (e.peer, e.event) == (1, "crashed") and w.lost(1)
     np.testing.assert_allclose([e.silent_s, e.token_s], [0.2, 0.0])
-    assert w.check(1.4) == [] and w.next_check(1.4) == float("inf")
+    # nothing left to judge, but the listener still looks every half bound (else it would
+    # take its own idleness for a stall)
+    assert w.check(1.4) == [] and w.next_check(1.4) == pytest.approx(1.65)
 
 
 def test_silence_alone_is_a_freeze_and_being_heard_again_is_back():
@@ -72,6 +74,7 @@ def test_a_listener_that_did_not_look_for_a_while_restarts_every_clock():
     w.heard(1, 0.1)
     w.heard(2, 0.1)
     assert w.check(0.2) == []
+    assert w.next_check(0.2) == pytest.approx(0.45)  # a listener that keeps to this is never stalled
     assert w.check(0.9) == [] and not w.lost(1)  # nobody heard for 0.8 s, but nobody looked for 0.7 s
     assert w.check(1.3) == []  # 0.4 s since the restart
     assert [(e.peer, e.event, round(e.silent_s, 9)) for e in w.check(1.45)] == [(1, "frozen", 0.55), (2, "frozen", 0.55)]
