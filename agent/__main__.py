@@ -22,7 +22,7 @@ from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
 from agent.rtfaults import AgentFaults
 from agent.transport import (
-    ZenohTransport, add_zenoh_arguments, unreachable_line, zenoh_config_from_args, zenoh_error_line,
+    ZenohTransport, add_zenoh_arguments, unreachable_line, zenoh_config, zenoh_config_from_args, zenoh_error_line,
 )
 
 
@@ -64,6 +64,13 @@ def _body(args):
     return DiffDriveBody(DiffDriveDriver(SerialLine(args.serial, args.baud), geometry), args.watchdog_s or 0.1)
 
 
+def _patient(conf: zenoh.Config, wait_s: float) -> zenoh.Config:
+    """``conf`` connecting for ``wait_s``: a robot may boot before its router, and a TLS
+    handshake on a loaded host can fail once, so it keeps trying while it waits for a world."""
+    conf.insert_json5("connect/timeout_ms", json.dumps(int(wait_s * 1000)))
+    return conf
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     end_on_signals()
@@ -86,20 +93,24 @@ def main(argv: list[str] | None = None) -> int:
         if fault_plan.seed is None:
             print(f"{name}: {args.faults}: faults.seed: missing (the launcher writes it)", file=sys.stderr)
             return 2
-    conf = zenoh_config_from_args(args)
-    # A robot may boot before its router, and a TLS handshake on a loaded host can fail
-    # once: keep connecting for as long as the agent waits for a world.
-    conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))
+    conf = _patient(zenoh_config_from_args(args), args.wait)
     body, usage = None, None
     try:
-        with zenoh.open(conf) as session:
-            if cfg is None:
+        if cfg is None:
+            with zenoh.open(conf) as session:
                 plan = fetch_plan(session, args.id, args.run_id, args.wait)
-                cfg, clock = plan["agent"], plan["clock"]
-                watchdog_s = watchdog_s or plan["watchdog_s"]
-                silence_s = silence_s or plan.get("silence_s")
-                if fault_plan is None and plan.get("faults"):
-                    fault_plan = parse_fault_text(plan["faults"], f"the fault plan served to agent {args.id}")
+            cfg, clock = plan["agent"], plan["clock"]
+            watchdog_s = watchdog_s or plan["watchdog_s"]
+            silence_s = silence_s or plan.get("silence_s")
+            if fault_plan is None and plan.get("faults"):
+                fault_plan = parse_fault_text(plan["faults"], f"the fault plan served to agent {args.id}")
+            if "links" in plan:
+                # a run linked along its graph: the agent's own port and its links to the
+                # world and its lower neighbours (higher ones reconnect to that port)
+                links = plan["links"]
+                conf = _patient(zenoh_config(args.mode, listen=links["listen"], connect=links["connect"],
+                                             config_file=args.zenoh_config, gossip=False), args.wait)
+        with zenoh.open(conf) as session:
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)
             with ZenohTransport(session, reliable=not args.best_effort) as transport:

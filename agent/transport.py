@@ -28,6 +28,7 @@ def zenoh_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | None = None,
+    gossip: bool = True,
 ) -> zenoh.Config:
     """The one place a Zenoh config is built.
 
@@ -37,12 +38,16 @@ def zenoh_config(
     ``CLIENT_CONNECT_S`` (Zenoh's default fails at once), so a client started before the
     process it connects to is listening, or through a proxy, still joins. ``mode=None`` keeps the
     file's mode (a TLS client preset must stay a client), or peer without a file.
+    ``gossip=False`` turns gossip scouting off: the session links only to its own
+    ``connect`` endpoints and to those that connect to it (a run linked along its graph).
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if mode is not None or not config_file:
         conf.insert_json5("mode", json.dumps(mode or "peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
+    if not gossip:
+        conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000}))
     conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     if any(ep.startswith("udp/") for ep in (listen or []) + (connect or [])):
@@ -60,16 +65,21 @@ def add_zenoh_arguments(
     parser, modes: tuple[str, ...], *, listen: list[str] | None = None, connect: list[str] | None = None
 ) -> None:
     """The Zenoh options every process entry point takes (``--connect``, ``--listen``,
-    ``--mode``, ``--zenoh-config``); ``listen``/``connect`` are the defaults (None: Zenoh's)."""
+    ``--mode``, ``--zenoh-config``, ``--no-gossip``); ``listen``/``connect`` are the defaults
+    (None: Zenoh's)."""
     parser.add_argument("--connect", action="append", default=connect, help="Zenoh endpoint to connect to")
     parser.add_argument("--listen", action="append", default=listen, help="Zenoh endpoint to listen on")
     parser.add_argument("--mode", default=None, choices=list(modes), help="default: the config file's, else peer")
     parser.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file to start from")
+    parser.add_argument("--no-gossip", dest="gossip", action="store_false",
+                        help="link only to the --connect endpoints and to who connects (no gossip scouting)")
 
 
 def zenoh_config_from_args(args) -> zenoh.Config:
     """The config of the options :func:`add_zenoh_arguments` declared."""
-    return zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+    return zenoh_config(
+        args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config, gossip=args.gossip
+    )
 
 
 def unreachable_line(exc: Exception, name: str, connect: list[str] | None, wait_s: float) -> str | None:

@@ -93,8 +93,11 @@ def test_fuzzing_a_running_run_changes_nothing_and_is_counted(paper, tmp_path):
     )
     runner.start()
     try:
-        with zenoh.open(zenoh_config("peer", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
-            assert started.wait(60), "the run did not start"
+        assert started.wait(60), "the run did not start"
+        # the run is linked along its graph: this peer links to every process by itself
+        info = json.loads((tmp_path / "run" / "connect.json").read_text())
+        assert info["connect"] == [f"tcp/127.0.0.1:{port}"]
+        with zenoh.open(zenoh_config("peer", listen=[], connect=[*info["connect"], *info["agents"].values()])) as session:
             pubs = [(session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK), receivers)
                     for key, receivers in targets]
             # A put before its route exists is lost: flood only once this peer has a link to

@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+from pathlib import Path
 
 import numpy as np
 
@@ -20,11 +21,11 @@ def assert_same_series(a_dir, b_dir):
         assert np.array_equal(a[key], b[key]), f"{key} differs"
 
 
-def run_both(scenario, tmp_path, source=None):
+def run_both(scenario, tmp_path, source=None, on_status=None):
     if source is None:
         source = tmp_path / "scenario_in.toml"
         source.write_text(scenario_to_toml(scenario))
-    dist = launch_run(scenario, str(source), tmp_path / "dist")
+    dist = launch_run(scenario, str(source), tmp_path / "dist", on_status=on_status)
     assert dist.ok, dist.failure
     run_reference(scenario, tmp_path / "ref")
     return dist
@@ -87,11 +88,51 @@ box = [[-0.5, 1.0], [-0.5, 1.0]]
 """
 
 
-def test_eight_agents_two_v0_agents_equal_reference(tmp_path):
+def tcp_connections(pid: int) -> set[tuple[int, int]]:
+    """(local port, remote port) of every ESTABLISHED TCP connection on 127.0.0.1 that
+    process ``pid`` holds, from /proc (its socket inodes matched in /proc/PID/net/tcp)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for line in Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        local, remote, state, inode = fields[1], fields[2], fields[3], fields[9]
+        if state == "01" and inode in inodes:
+            found.add((int(local.split(":")[1], 16), int(remote.split(":")[1], 16)))
+    return found
+
+
+def test_eight_agents_two_v0_agents_equal_reference_linked_along_their_graph_only(tmp_path):
     scenario = parse_scenario(EIGHT, "eight.toml")
     assert (scenario.n, scenario.a, scenario.pinned) == (8, 13, (2, 7))
-    run_both(scenario, tmp_path)
+    linked: dict[str, list[str]] = {}  # role -> the other end of each of its connections
+
+    def on_status(status):
+        if status["tick"] > 50 and not linked:
+            roles = ["world"] + [f"agent {i}" for i in range(1, scenario.n + 1)]
+            pids = {role: pid_of(role) for role in roles} | {"launcher": os.getpid()}
+            ends = {conn: role for role, pid in pids.items() for conn in tcp_connections(pid)}
+            # the other end of a connection (a, b) is the process holding (b, a)
+            for conn, role in ends.items():
+                linked.setdefault(role, []).append(ends.get(conn[::-1], f"port {conn[1]}"))
+
+    run_both(scenario, tmp_path, on_status=on_status)
     assert_same_series(tmp_path / "dist", tmp_path / "ref")
+    assert linked, "the run ended before the test could look at its links"
+    agents = [f"agent {i}" for i in range(1, scenario.n + 1)]
+    assert sorted(linked["world"]) == sorted(agents + ["launcher"])
+    assert linked["launcher"] == ["world"]
+    for i in range(1, scenario.n + 1):  # one connection per graph edge, one to the world
+        assert sorted(linked[f"agent {i}"]) == sorted(["world"] + [f"agent {j + 1}" for j in scenario.neighbours(i - 1)])
+    info = json.loads((tmp_path / "dist" / "connect.json").read_text())
+    assert sorted(info["agents"]) == sorted(str(i) for i in range(1, scenario.n + 1))
+    assert len(set(info["agents"].values()) | set(info["connect"])) == scenario.n + 1
 
 
 def test_a_killed_agent_fails_the_run_and_nothing_is_left(paper, tmp_path):

@@ -250,6 +250,8 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
         latencies[f"agent {j}"] = seen["wall"] - killed
     print("kill -9 agent 3 -> detected after", {k: f"{1e3 * v:.1f} ms" for k, v in latencies.items()})
     assert [j["agent"] for j in live["joined"]] == [3] and live["joined"][0]["pid"] == replacement.pid
+    for j in (1, 2, 4):  # linked to its neighbours again: 1 and 2 by the replacement, 4 by itself
+        assert "back" in [e["event"] for e in _about(live["neighbours"][str(j)], 3, killed)], j
     back = [e for e in later if e["event"] == "back"]
     assert back
     report = m["realtime"]["agents"]["3"]["report"]

@@ -12,7 +12,7 @@ from agent.transport import zenoh_config
 from agent.wire import Command
 from tools.launcher import free_port
 from world.realtime import CommandHold, placeholder_commands
-from world.serve import agent_plan, serve_configs
+from world.serve import agent_plan, graph_links, serve_configs
 
 
 def command(tick, v):
@@ -47,6 +47,18 @@ def test_plans_carry_the_fault_plan_with_the_run_seed(paper):
     plan = parse_fault_text('[faults]\n[[faults.link]]\nloss = { model = "bernoulli", p = 0.2 }\n', "plan")
     served = parse_fault_text(agent_plan(paper.with_faults(plan), 2, "r1")["faults"], "served")
     assert served.seed == paper.seed and served.rules == plan.rules
+
+
+def test_graph_links_give_each_edge_one_link_from_its_higher_end(paper):
+    # paper edges: 1-2, 1-3, 1-4, 1-5, 2-3, 3-4, 4-5
+    agents = {i: f"tcp/127.0.0.1:{2000 + i}" for i in range(1, 6)}
+    links = graph_links(paper, ["tcp/127.0.0.1:2000"], agents)
+    lower = {1: [], 2: [1], 3: [1, 2], 4: [1, 3], 5: [1, 4]}
+    for i in range(1, 6):
+        assert links[i] == {"listen": [agents[i]], "connect": ["tcp/127.0.0.1:2000", *(agents[j] for j in lower[i])]}
+    assert sum(len(link["connect"]) - 1 for link in links.values()) == paper.a
+    assert agent_plan(paper, 4, "r1", links[4])["links"] == links[4]
+    assert "links" not in agent_plan(paper, 4, "r1")
 
 
 def test_an_agent_fetches_its_plan_and_refuses_to_guess_between_runs(paper):

@@ -1,8 +1,9 @@
 """The bare ceiling: a run's processes and lockstep message pattern with no control law.
 
 One world process and one process per agent, started and connected exactly as
-:func:`tools.launcher.launch_run` does (peer Zenoh on loopback, the world listening, each
-agent connecting to it and listening on its own port), exchange per tick the messages of a
+:func:`tools.launcher.launch_run` does (peer Zenoh on loopback without gossip, the world
+listening, each agent listening on its own port and connecting to the world and to its
+neighbours j < i: links along the formation graph only), exchange per tick the messages of a
 real run with the same keys and sizes: SENSE world -> agent, ESTIMATE agent -> each graph
 neighbour, COMMAND agent -> world, tick k+1 only after every command of tick k. Messages are
 packed by :class:`agent.wire.Codec` (same envelope, same body shapes) and sent through
@@ -275,11 +276,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="world: where to write the measurements (JSON)")
     parser.add_argument("--listen", action="append", default=None)
     parser.add_argument("--connect", action="append", default=None)
+    parser.add_argument("--no-gossip", dest="gossip", action="store_false")
     parser.add_argument("--parent-pid", type=int, default=None)
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
-    conf = zenoh_config("peer", listen=args.listen, connect=args.connect)
+    conf = zenoh_config("peer", listen=args.listen, connect=args.connect, gossip=args.gossip)
     try:
         if args.role == "world":
             scenario = load_scenario(args.scenario)
@@ -310,12 +312,18 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
     Raises CeilingError when a process fails; every process of the run has ended by then.
     """
     from tools.launcher import Child, _end_all, free_port, new_run_id
+    from world.serve import graph_links
 
     run_id = new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    world_ep = f"tcp/127.0.0.1:{free_port()}"
+    ports: set[int] = set()
+    while len(ports) <= scenario.n:
+        ports.add(free_port())
+    world_port, *agent_ports = sorted(ports)
+    world_ep = f"tcp/127.0.0.1:{world_port}"
+    links = graph_links(scenario, [world_ep], {i: f"tcp/127.0.0.1:{p}" for i, p in enumerate(agent_ports, start=1)})
     me = str(os.getpid())
     children: list[Child] = []
     zygote: Zygote | None = None
@@ -341,14 +349,15 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
         world = spawn(
             "world",
             ["world", "--scenario", scenario_source, "--run-id", run_id, "--out", str(out / "metrics.json"),
-             "--listen", world_ep],
+             "--listen", world_ep, "--no-gossip"],
         )
         zygote = Zygote(["tools.ceiling"], logs / "zygote.log", python=python)
         for i in range(1, scenario.n + 1):
             cfg_path = out / f"agent_{i}.json"
             scenario.agent_config(i, run_id).save(cfg_path)
-            spawn(f"agent {i}", ["agent", "--config", str(cfg_path), "--connect", world_ep,
-                                 "--listen", "tcp/127.0.0.1:0"])
+            zargs = [*(a for ep in links[i]["listen"] for a in ("--listen", ep)),
+                     *(a for ep in links[i]["connect"] for a in ("--connect", ep))]
+            spawn(f"agent {i}", ["agent", "--config", str(cfg_path), *zargs, "--no-gossip"])
         failure = _supervise(children, world)
     except ZygoteError as exc:
         failure = str(exc)

@@ -34,6 +34,7 @@ from agent.wire import Codec, Keys, Kind, WireError
 from agent.zygote import Forked, Zygote, ZygoteError
 from world.realtime import realtime_agent_config
 from world.scenario import Scenario
+from world.serve import graph_links
 
 POLL_S = 0.05
 EXIT_GRACE_S = 10.0
@@ -120,6 +121,11 @@ def launch_run(
     ``world_listen`` adds endpoints the world listens on; an agent in ``agent_connect``
     (id -> endpoint) runs as a Zenoh client connected only to that endpoint (e.g. a
     ``zflock proxy`` in front of a world UDP listener), so all its traffic takes that path.
+    Without ``agent_connect``, the run is linked along its formation graph only: every
+    agent listens on a port of its own and connects to the world and to its neighbours
+    j < i (:func:`world.serve.graph_links`), gossip is off in every process, and
+    ``connect.json`` lists every agent's endpoint (``agents``); with it, the processes
+    form Zenoh's full peer mesh.
     ``python`` runs the world and the zygote that forks the agents; with ``fork_agents``
     False, each agent is a ``python -m agent`` of its own instead (e.g. under a profiler).
     """
@@ -132,6 +138,13 @@ def launch_run(
     logs.mkdir(exist_ok=True)
     port = port or free_port()
     world_ep = f"tcp/127.0.0.1:{port}"
+    graph_only = not agent_connect
+    gossip_args = ["--no-gossip"] if graph_only else []
+    ports = {port}
+    while graph_only and len(ports) <= scenario.n:
+        ports.add(free_port())
+    agent_eps = {i: f"tcp/127.0.0.1:{p}" for i, p in enumerate(sorted(ports - {port}), start=1)}
+    links = graph_links(scenario, [world_ep], agent_eps) if graph_only else {}
     me = str(os.getpid())
     start = time.perf_counter()
     children: list[Child] = []
@@ -161,13 +174,15 @@ def launch_run(
         plan_path = out / "faults.toml"
         plan_path.write_text(plan_to_toml(scenario.faults.with_seed(scenario.seed)))
         fault_args = ["--faults", str(plan_path)]
-    (out / "connect.json").write_text(json.dumps({"run_id": run_id, "connect": [world_ep]}))
+    info = {"run_id": run_id, "connect": [world_ep]} | ({"agents": agent_eps} if graph_only else {})
+    (out / "connect.json").write_text(json.dumps(info))
+    links_args = ["--agent-links", str(out / "connect.json"), *gossip_args] if graph_only else []
     try:
         world = spawn(
             "world",
             ["-m", "world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
              "--run-id", run_id, "--listen", world_ep, *[a for ep in world_listen for a in ("--listen", ep)],
-             "--clock", scenario.clock, *fault_args] + (["--tracker"] if tracker else []),
+             "--clock", scenario.clock, *fault_args, *links_args] + (["--tracker"] if tracker else []),
         )
         # started while the world starts; it serves the run until the end, like a router
         servers = []
@@ -176,8 +191,11 @@ def launch_run(
             children.append(Child("zygote", zygote.popen, zygote.log))
             servers.append(children[-1])
         if tracker:
+            # the pose feed hears every agent's commands: a link to each
+            feed_links = [a for ep in agent_eps.values() for a in ("--connect", ep)] + gossip_args
             servers.append(spawn("pose feed", ["-m", "world.tracker", "--scenario", scenario_source, "--seed",
-                                               str(scenario.seed), "--run-id", run_id, "--connect", world_ep]))
+                                               str(scenario.seed), "--run-id", run_id, "--connect", world_ep,
+                                               *feed_links]))
         realtime = scenario.clock == "realtime"
         rates = scenario.realtime
         clock_args = (
@@ -189,11 +207,15 @@ def launch_run(
             cfg_path = out / "agents" / f"agent_{i}.json"
             (realtime_agent_config(scenario, i, run_id) if realtime else scenario.agent_config(i, run_id)).save(cfg_path)
             if agent_connect and i in agent_connect:
-                links = ["--mode", "client", "--connect", agent_connect[i], "--best-effort"]
+                zargs = ["--mode", "client", "--connect", agent_connect[i], "--best-effort"]
+            elif graph_only:
+                zargs = [*(a for ep in links[i]["listen"] for a in ("--listen", ep)),
+                         *(a for ep in links[i]["connect"] for a in ("--connect", ep)), *gossip_args]
             else:
-                links = ["--connect", world_ep, "--listen", "tcp/127.0.0.1:0"]
-            spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), *links, *fault_args, *clock_args])
-        with zenoh.open(zenoh_config("peer", listen=[], connect=[world_ep])) as session, ZenohTransport(session) as tr:
+                zargs = ["--connect", world_ep, "--listen", "tcp/127.0.0.1:0"]
+            spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), *zargs, *fault_args, *clock_args])
+        status_conf = zenoh_config("peer", listen=[], connect=[world_ep], gossip=not graph_only)
+        with zenoh.open(status_conf) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
             failure = _supervise(children, world, statuses, codec, on_status, servers, exits if realtime else None,

@@ -16,7 +16,7 @@ from agent.wire import POSE_FEED_KEY
 from world.process import WorldError
 from world.scenario import CLOCKS, ScenarioError, load_scenario
 from tools.launcher import new_run_id
-from world.serve import serve_world
+from world.serve import graph_links, serve_world
 
 CONNECT_TIMEOUT_S = 30.0
 
@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process dies")
     parser.add_argument("--wait", type=float, default=CONNECT_TIMEOUT_S, help="seconds to try the --connect endpoints")
+    parser.add_argument("--agent-links", default=None, metavar="CONNECT_JSON",
+                        help="a run linked along its graph: the run's connect.json, whose agent endpoints "
+                             "the world serves each agent with its plan")
     args = parser.parse_args(argv)
     end_on_signals()
     die_with_parent(args.parent_pid)
@@ -56,6 +59,16 @@ def main(argv: list[str] | None = None) -> int:
         args.clock = "realtime"
     if args.clock is not None:
         scenario = scenario.with_clock(args.clock)
+    links = None
+    if args.agent_links is not None:
+        try:
+            info = json.loads(Path(args.agent_links).read_text())
+            agents = {int(i): str(ep) for i, ep in info["agents"].items()}
+            links = graph_links(scenario, [str(ep) for ep in info["connect"]], agents)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"world: {args.agent_links}: not a connect.json with every agent's endpoint ({exc!r})",
+                  file=sys.stderr)
+            return 2
     run_id = args.run_id or new_run_id()
     out = Path(args.out or f"runs/{scenario.name}-{run_id}")
     print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
@@ -65,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     metrics = None
     try:
         with zenoh.open(conf) as session:
-            metrics = serve_world(scenario, session, run_id, out, tracker_key=args.tracker)
+            metrics = serve_world(scenario, session, run_id, out, tracker_key=args.tracker, links=links)
     except WorldError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1
