@@ -1,6 +1,7 @@
 """Garbage on the wire: decoding never raises anything but WireError, and a running run
 that receives 10^5 malformed payloads on every key counts each one and is unchanged."""
 
+import json
 import threading
 import time
 

@@ -217,8 +217,12 @@ def _take_status(state: LiveState, codec: Codec, payload: bytes) -> None:
         state.on_status(body, time.monotonic())
 
 
-def attach(endpoint: str, run_id: str, *, mode: str = "peer", console: Console) -> LiveState:
-    """Open a Zenoh session to ``endpoint`` and :func:`follow` run ``run_id`` on it."""
+def attach(endpoint: str, run_id: str, *, mode: str = "client", console: Console) -> LiveState:
+    """Open a Zenoh session to ``endpoint`` and :func:`follow` run ``run_id`` on it.
+
+    A client by default: the world (or router) it connects to forwards every process's
+    token to it, also in a run linked along its graph, where a peer would hear the world's
+    alone."""
     import zenoh
 
     from agent.transport import ZenohTransport, zenoh_config

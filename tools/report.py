@@ -608,7 +608,7 @@ def export_command(
 def view_command(
     connect: Annotated[str, typer.Option("--connect", help="Zenoh endpoint of the run, e.g. tcp/127.0.0.1:7447")],
     run_id: Annotated[str, typer.Option("--run-id", help="the run's id (run.json: run_id)")],
-    mode: Annotated[str, typer.Option("--mode", help="Zenoh mode of this viewer: peer or client")] = "peer",
+    mode: Annotated[str, typer.Option("--mode", help="Zenoh mode of this viewer: client or peer")] = "client",
 ) -> None:
     """Watch a running run live over Zenoh (subscribes only: changes nothing). Ctrl-C to leave."""
     import zenoh
