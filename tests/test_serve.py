@@ -1,6 +1,9 @@
 """The world's held commands and config queryables; an agent fetching its config."""
 
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -59,6 +62,18 @@ def test_graph_links_give_each_edge_one_link_from_its_higher_end(paper):
     assert sum(len(link["connect"]) - 1 for link in links.values()) == paper.a
     assert agent_plan(paper, 4, "r1", links[4])["links"] == links[4]
     assert "links" not in agent_plan(paper, 4, "r1")
+
+
+def test_agent_links_without_every_agent_are_one_line_exit_2(tmp_path):
+    links = tmp_path / "connect.json"
+    links.write_text(json.dumps({"run_id": "r1", "connect": ["tcp/127.0.0.1:2000"],
+                                 "agents": {str(i): f"tcp/127.0.0.1:{2000 + i}" for i in range(1, 5)}}))
+    argv = [sys.executable, "-m", "world", "--scenario", "paper-flocking", "--out", str(tmp_path / "w"),
+            "--agent-links", str(links)]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (f"world: {links}: not a connect.json with every agent's endpoint (KeyError: 5)")
+    assert not (tmp_path / "w").exists()
 
 
 def test_an_agent_fetches_its_plan_and_refuses_to_guess_between_runs(paper):

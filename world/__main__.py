@@ -66,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
             agents = {int(i): str(ep) for i, ep in info["agents"].items()}
             links = graph_links(scenario, [str(ep) for ep in info["connect"]], agents)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-            print(f"world: {args.agent_links}: not a connect.json with every agent's endpoint ({exc!r})",
-                  file=sys.stderr)
+            print(f"world: {args.agent_links}: not a connect.json with every agent's endpoint "
+                  f"({type(exc).__name__}: {exc})", file=sys.stderr)
             return 2
     run_id = args.run_id or new_run_id()
     out = Path(args.out or f"runs/{scenario.name}-{run_id}")
