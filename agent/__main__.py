@@ -64,13 +64,6 @@ def _body(args):
     return DiffDriveBody(DiffDriveDriver(SerialLine(args.serial, args.baud), geometry), args.watchdog_s or 0.1)
 
 
-def _patient(conf: zenoh.Config, wait_s: float) -> zenoh.Config:
-    """``conf`` connecting for ``wait_s``: a robot may boot before its router, and a TLS
-    handshake on a loaded host can fail once, so it keeps trying while it waits for a world."""
-    conf.insert_json5("connect/timeout_ms", json.dumps(int(wait_s * 1000)))
-    return conf
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     end_on_signals()
@@ -93,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         if fault_plan.seed is None:
             print(f"{name}: {args.faults}: faults.seed: missing (the launcher writes it)", file=sys.stderr)
             return 2
-    conf = _patient(zenoh_config_from_args(args), args.wait)
+    conf = zenoh_config_from_args(args, connect_wait_s=args.wait)  # for as long as it waits for a world
     body, usage = None, None
     try:
         if cfg is None:
@@ -108,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                 # a run linked along its graph: the agent's own port and its links to the
                 # world and its lower neighbours (higher ones reconnect to that port)
                 links = plan["links"]
-                conf = _patient(zenoh_config(args.mode, listen=links["listen"], connect=links["connect"],
-                                             config_file=args.zenoh_config, gossip=False), args.wait)
+                conf = zenoh_config(args.mode, listen=links["listen"], connect=links["connect"],
+                                    config_file=args.zenoh_config, gossip=False, connect_wait_s=args.wait)
         with zenoh.open(conf) as session:
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)

@@ -29,6 +29,7 @@ def zenoh_config(
     connect: list[str] | None = None,
     config_file: str | None = None,
     gossip: bool = True,
+    connect_wait_s: float | None = None,
 ) -> zenoh.Config:
     """The one place a Zenoh config is built.
 
@@ -40,6 +41,8 @@ def zenoh_config(
     file's mode (a TLS client preset must stay a client), or peer without a file.
     ``gossip=False`` turns gossip scouting off: the session links only to its own
     ``connect`` endpoints and to those that connect to it (a run linked along its graph).
+    ``connect_wait_s`` makes the process keep trying its endpoints that long, whatever its
+    mode (a robot may boot before its router, a TLS handshake on a loaded host can fail once).
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if mode is not None or not config_file:
@@ -48,7 +51,9 @@ def zenoh_config(
     conf.insert_json5("open/return_conditions/connect_scouted", "false")
     if not gossip:
         conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000}))
+    timeout = {"router": -1, "peer": -1, "client": CLIENT_CONNECT_S * 1000} if connect_wait_s is None \
+        else int(connect_wait_s * 1000)
+    conf.insert_json5("connect/timeout_ms", json.dumps(timeout))
     conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     if any(ep.startswith("udp/") for ep in (listen or []) + (connect or [])):
         # a lost handshake datagram costs this long before Zenoh tries again (default 10 s)
@@ -75,11 +80,10 @@ def add_zenoh_arguments(
                         help="link only to the --connect endpoints and to who connects (no gossip scouting)")
 
 
-def zenoh_config_from_args(args) -> zenoh.Config:
+def zenoh_config_from_args(args, connect_wait_s: float | None = None) -> zenoh.Config:
     """The config of the options :func:`add_zenoh_arguments` declared."""
-    return zenoh_config(
-        args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config, gossip=args.gossip
-    )
+    return zenoh_config(args.mode, listen=args.listen, connect=args.connect, config_file=args.zenoh_config,
+                        gossip=args.gossip, connect_wait_s=connect_wait_s)
 
 
 def unreachable_line(exc: Exception, name: str, connect: list[str] | None, wait_s: float) -> str | None:

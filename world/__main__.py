@@ -72,9 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     run_id = args.run_id or new_run_id()
     out = Path(args.out or f"runs/{scenario.name}-{run_id}")
     print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {out}", flush=True)
-    conf = zenoh_config_from_args(args)
-    # A router may start after the world, and a TLS handshake on a loaded host can fail once.
-    conf.insert_json5("connect/timeout_ms", json.dumps(int(args.wait * 1000)))
+    conf = zenoh_config_from_args(args, connect_wait_s=args.wait)  # a router may start after the world
     metrics = None
     try:
         with zenoh.open(conf) as session:
