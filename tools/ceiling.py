@@ -311,37 +311,22 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
     Returns the world's measurements plus ``agents`` (each agent's summary) and ``wall_s``.
     Raises CeilingError when a process fails; every process of the run has ended by then.
     """
-    from tools.launcher import Child, _end_all, free_port, new_run_id
+    from tools.launcher import Child, _end_all, free_port, link_args, loopback_endpoints, new_run_id, start_child
     from world.serve import graph_links
 
     run_id = new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    ports: set[int] = set()
-    while len(ports) <= scenario.n:
-        ports.add(free_port())
-    world_port, *agent_ports = sorted(ports)
+    world_port = free_port()
     world_ep = f"tcp/127.0.0.1:{world_port}"
-    links = graph_links(scenario, [world_ep], {i: f"tcp/127.0.0.1:{p}" for i, p in enumerate(agent_ports, start=1)})
+    links = graph_links(scenario, [world_ep], loopback_endpoints(range(1, scenario.n + 1), taken={world_port}))
     me = str(os.getpid())
     children: list[Child] = []
     zygote: Zygote | None = None
 
     def spawn(role: str, args: list[str]) -> Child:
-        name = role.replace(" ", "_")
-        log = logs / f"{name}.log"
-        if zygote is not None:
-            popen = zygote.spawn("tools.ceiling", [*args, "--parent-pid", me], logs / f"{name}.out", log, role)
-        else:
-            with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
-                popen = subprocess.Popen(
-                    [python, "-m", "tools.ceiling", *args, "--parent-pid", me],
-                    stdout=stdout,
-                    stderr=err,
-                    start_new_session=True,
-                )
-        children.append(Child(role, popen, log))
+        children.append(start_child(role, "tools.ceiling", args, logs, me, python, zygote))
         return children[-1]
 
     start = time.perf_counter()
@@ -355,9 +340,7 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
         for i in range(1, scenario.n + 1):
             cfg_path = out / f"agent_{i}.json"
             scenario.agent_config(i, run_id).save(cfg_path)
-            zargs = [*(a for ep in links[i]["listen"] for a in ("--listen", ep)),
-                     *(a for ep in links[i]["connect"] for a in ("--connect", ep))]
-            spawn(f"agent {i}", ["agent", "--config", str(cfg_path), *zargs, "--no-gossip"])
+            spawn(f"agent {i}", ["agent", "--config", str(cfg_path), *link_args(links[i]), "--no-gossip"])
         failure = _supervise(children, world)
     except ZygoteError as exc:
         failure = str(exc)

@@ -84,6 +84,38 @@ def free_port() -> int:
     raise RuntimeError(f"no free TCP port on 127.0.0.1 between 10000 and {low}")
 
 
+def loopback_endpoints(ids, taken: set[int] = frozenset()) -> dict[int, str]:
+    """A loopback TCP endpoint of its own for each of ``ids`` (free ports, none in ``taken``)."""
+    ports: set[int] = set()
+    while len(ports) < len(ids):
+        port = free_port()
+        if port not in taken:
+            ports.add(port)
+    return {i: f"tcp/127.0.0.1:{p}" for i, p in zip(ids, sorted(ports))}
+
+
+def link_args(links: dict) -> list[str]:
+    """The ``--listen`` / ``--connect`` arguments of one agent's entry of
+    :func:`world.serve.graph_links`."""
+    return [*(a for ep in links["listen"] for a in ("--listen", ep)),
+            *(a for ep in links["connect"] for a in ("--connect", ep))]
+
+
+def start_child(role: str, module: str, argv: list[str], logs: Path, parent_pid: str, python: str,
+                zygote: Zygote | None = None) -> Child:
+    """Start ``module argv --parent-pid parent_pid`` as ``role``, its stdout and stderr in
+    ``logs/<role>.out`` and ``.log``: forked by ``zygote`` (which must serve ``module``), or
+    else as ``python -m module`` in a process group of its own."""
+    name = role.replace(" ", "_")
+    log, out = logs / f"{name}.log", logs / f"{name}.out"
+    argv = [*argv, "--parent-pid", parent_pid]
+    if zygote is not None:
+        return Child(role, zygote.spawn(module, argv, out, log, role), log)
+    with open(log, "wb") as err, open(out, "wb") as stdout:
+        popen = subprocess.Popen([python, "-m", module, *argv], stdout=stdout, stderr=err, start_new_session=True)
+    return Child(role, popen, log)
+
+
 def _ephemeral_start() -> int:
     try:
         low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
@@ -140,10 +172,7 @@ def launch_run(
     world_ep = f"tcp/127.0.0.1:{port}"
     graph_only = not agent_connect
     gossip_args = ["--no-gossip"] if graph_only else []
-    ports = {port}
-    while graph_only and len(ports) <= scenario.n:
-        ports.add(free_port())
-    agent_eps = {i: f"tcp/127.0.0.1:{p}" for i, p in enumerate(sorted(ports - {port}), start=1)}
+    agent_eps = loopback_endpoints(range(1, scenario.n + 1), taken={port}) if graph_only else {}
     links = graph_links(scenario, [world_ep], agent_eps) if graph_only else {}
     me = str(os.getpid())
     start = time.perf_counter()
@@ -151,16 +180,11 @@ def launch_run(
     zygote: Zygote | None = None
 
     def spawn(role: str, args: list[str]) -> Child:
-        name = role.replace(" ", "_")
-        log = logs / f"{name}.log"
-        if zygote is not None and args[:2] == ["-m", "agent"]:
-            popen = zygote.spawn("agent.__main__", [*args[2:], "--parent-pid", me], logs / f"{name}.out", log, role)
+        _, module, *argv = args  # ["-m", module, ...]
+        if zygote is not None and module == "agent":
+            child = start_child(role, "agent.__main__", argv, logs, me, python, zygote)
         else:
-            with open(log, "wb") as err, open(logs / f"{name}.out", "wb") as stdout:
-                popen = subprocess.Popen(
-                    [python, *args, "--parent-pid", me], stdout=stdout, stderr=err, start_new_session=True
-                )
-        child = Child(role, popen, log)
+            child = start_child(role, module, argv, logs, me, python)
         children.append(child)
         return child
 
@@ -209,8 +233,7 @@ def launch_run(
             if agent_connect and i in agent_connect:
                 zargs = ["--mode", "client", "--connect", agent_connect[i], "--best-effort"]
             elif graph_only:
-                zargs = [*(a for ep in links[i]["listen"] for a in ("--listen", ep)),
-                         *(a for ep in links[i]["connect"] for a in ("--connect", ep)), *gossip_args]
+                zargs = [*link_args(links[i]), *gossip_args]
             else:
                 zargs = ["--connect", world_ep, "--listen", "tcp/127.0.0.1:0"]
             spawn(f"agent {i}", ["-m", "agent", "--config", str(cfg_path), *zargs, *fault_args, *clock_args])
