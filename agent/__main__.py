@@ -18,9 +18,7 @@ from agent.config import AgentConfig
 from agent.faults import FaultPlanError, Faults, load_fault_plan, parse_fault_text
 from agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
 from agent.process import AgentError, run_agent
-from agent.realtime import run_realtime_agent
 from agent.remote import FetchError, fetch_plan
-from agent.rtfaults import AgentFaults
 from agent.transport import (
     ZenohTransport, add_zenoh_arguments, unreachable_line, zenoh_config, zenoh_config_from_args, zenoh_error_line,
 )
@@ -114,6 +112,11 @@ def main(argv: list[str] | None = None) -> int:
                     lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
                     summary = {"ticks": report.ticks, "repeated": report.repeated, "lost": report.lost}
                 else:
+                    # imported here: a lockstep agent (forked from a zygote that imported
+                    # this module) does not carry the realtime loop's code in its memory
+                    from agent.realtime import run_realtime_agent
+                    from agent.rtfaults import AgentFaults
+
                     body, lockstep_cpu = _body(args), None
                     # the plan judges this agent's receivers in wall-clock time (agent.rtfaults)
                     with AgentFaults(cfg.agent_id, cfg.neighbours, cfg.run_id, cfg.n_estimates, fault_plan,

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 LAWS = ("flocking", "target")
 LEADER_ESTIMATES = ("measured", "observer")
@@ -78,9 +78,11 @@ class AgentConfig:
         data["initial_estimates"] = tuple(tuple(e) for e in data["initial_estimates"])
         return cls(**data)
 
-    def save(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_dict(), indent=1))
+    def save(self, path: str | os.PathLike) -> None:
+        with open(path, "w") as file:
+            file.write(json.dumps(self.to_dict(), indent=1))
 
     @classmethod
-    def load(cls, path: Path) -> "AgentConfig":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+    def load(cls, path: str | os.PathLike) -> "AgentConfig":
+        with open(path) as file:
+            return cls.from_dict(json.loads(file.read()))

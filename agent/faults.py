@@ -19,13 +19,12 @@ message is the tick it is for, and its time is that tick's time (see :class:`Fau
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
-import statistics
-import tomllib
+import os
 from collections import deque
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -194,7 +193,13 @@ class Uniform:
         return max(0.0, lo + u * (hi - lo))
 
 
-_STD_NORMAL = statistics.NormalDist()
+@functools.cache
+def _std_normal():
+    # imported on first use: statistics brings decimal, fractions and random (0.7 MB in
+    # every agent process), and only this delay model needs it
+    from statistics import NormalDist
+
+    return NormalDist()
 
 
 @dataclass(frozen=True)
@@ -210,9 +215,10 @@ class TruncatedNormal:
         mu, sd, lo, hi = self.mean.at(t), self.std.at(t), self.low.at(t), self.high.at(t)
         if sd <= 0.0:
             return min(max(mu, lo), hi)
-        a, b = _STD_NORMAL.cdf((lo - mu) / sd), _STD_NORMAL.cdf((hi - mu) / sd)
+        normal = _std_normal()
+        a, b = normal.cdf((lo - mu) / sd), normal.cdf((hi - mu) / sd)
         q = min(max(a + u * (b - a), 1e-15), 1.0 - 1e-15)
-        return max(0.0, min(max(mu + sd * _STD_NORMAL.inv_cdf(q), lo), hi))
+        return max(0.0, min(max(mu + sd * normal.inv_cdf(q), lo), hi))
 
 
 @dataclass(frozen=True)
@@ -989,7 +995,7 @@ def _loss_model(r: _Reader):
     return model
 
 
-def _delay_model(r: _Reader, base: Path | None):
+def _delay_model(r: _Reader, base: str | os.PathLike | None):
     kind = r.string("model", "constant", ("constant", "uniform", "normal", "pareto", "trace"))
     secs = dict(low=0.0)
     if kind == "constant":
@@ -1013,22 +1019,23 @@ def _delay_model(r: _Reader, base: Path | None):
         path = r.get("path")
         if not isinstance(path, str):
             raise r.fail("path", f"expected a file name, got {path!r}")
-        file = Path(path) if base is None or Path(path).is_absolute() else base / path
+        file = path if base is None else os.path.join(base, path)  # join keeps an absolute path
         try:
-            lines = (line.split("#", 1)[0].strip() for line in file.read_text().splitlines())
+            with open(file) as trace:
+                lines = (line.split("#", 1)[0].strip() for line in trace.read().splitlines())
             samples = [float(x) for x in lines if x]
         except (OSError, ValueError) as exc:
             raise r.fail("path", f"cannot read delays (one number of seconds per line): {exc}") from None
         if not samples or any(not math.isfinite(x) or x < 0 for x in samples):
             raise r.fail("path", "needs at least one finite delay >= 0 s")
         # the plan as written (e.g. into a run folder) must find the trace from anywhere
-        path = r.data["path"] = str(file.resolve())
+        path = r.data["path"] = os.path.realpath(file)
         model = Empirical(path, tuple(samples))
     r.reject_unknown()
     return model
 
 
-def _rule(r: _Reader, n: int | None, base: Path | None) -> LinkRule:
+def _rule(r: _Reader, n: int | None, base: str | os.PathLike | None) -> LinkRule:
     channels = r.get("channels", ["est"])
     if not isinstance(channels, list) or not channels or any(c not in CHANNELS for c in channels):
         raise r.fail("channels", f"expected a list of {', '.join(CHANNELS)}, got {channels!r}")
@@ -1052,7 +1059,7 @@ def _rule(r: _Reader, n: int | None, base: Path | None) -> LinkRule:
     return LinkRule(frozenset(channels), links, start, end, loss, delay, dup, order, rate)
 
 
-def parse_fault_table(data: dict, source: str, n: int | None = None, base: Path | None = None,
+def parse_fault_table(data: dict, source: str, n: int | None = None, base: str | os.PathLike | None = None,
                       where: str = "faults") -> FaultPlan:
     """The plan of a ``[faults]`` table; ``n`` (when known) bounds agent ids, ``base`` is
     where relative trace files are. Raises FaultPlanError."""
@@ -1095,8 +1102,10 @@ def parse_fault_table(data: dict, source: str, n: int | None = None, base: Path 
     return FaultPlan(seed, staleness, max_age, rules, tuple(partitions), tuple(freezes), dict(data))
 
 
-def parse_fault_text(text: str, source: str, n: int | None = None, base: Path | None = None) -> FaultPlan:
+def parse_fault_text(text: str, source: str, n: int | None = None, base: str | os.PathLike | None = None) -> FaultPlan:
     """A plan file: a TOML document with one ``[faults]`` table."""
+    import tomllib  # here: an agent without a plan file never parses TOML
+
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -1109,13 +1118,14 @@ def parse_fault_text(text: str, source: str, n: int | None = None, base: Path | 
     return parse_fault_table(data["faults"], source, n, base)
 
 
-def load_fault_plan(path: str | Path, n: int | None = None) -> FaultPlan:
-    path = Path(path)
+def load_fault_plan(path: str | os.PathLike, n: int | None = None) -> FaultPlan:
+    path = os.fspath(path)
     try:
-        text = path.read_text()
+        with open(path) as file:
+            text = file.read()
     except (OSError, UnicodeDecodeError) as exc:
         raise FaultPlanError(f"{path}: cannot read: {exc}") from None
-    return parse_fault_text(text, str(path), n, path.parent)
+    return parse_fault_text(text, path, n, os.path.dirname(path))
 
 
 def plan_warnings(plan: FaultPlan, edges: set[tuple[int, int]], source: str) -> list[str]:

@@ -7,7 +7,6 @@ import os
 import signal
 import sys
 import time
-from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
 # Handshake messages and lockstep repeats are sent again at intervals that double from their
@@ -48,7 +47,8 @@ def die_with_parent(parent_pid: int | None) -> None:
 def _parent_of(pid: int) -> int | None:
     """The parent pid of process ``pid`` (from /proc); None when it cannot be read."""
     try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        with open(f"/proc/{pid}/stat") as stat:
+            return int(stat.read().rsplit(")", 1)[1].split()[1])
     except (OSError, IndexError, ValueError):
         return None
 

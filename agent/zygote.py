@@ -28,13 +28,11 @@ import json
 import os
 import select
 import signal
-import subprocess
 import sys
 import threading
 import time
 import traceback
 from collections import deque
-from pathlib import Path
 
 from agent.lifecycle import die_with_parent, end_on_signals, exit_text, process_usage
 
@@ -300,6 +298,8 @@ class Forked:
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
+        import subprocess  # the parent's side only: every forked child inherits the zygote's imports
+
         if self.returncode is None:
             self.returncode = self._zygote._exit_code(self.pid, timeout)
             if self.returncode is None:
@@ -313,7 +313,9 @@ class Zygote:
     zygote could not report (the zygote died) is killed here and counts as killed by SIGKILL.
     """
 
-    def __init__(self, modules: list[str], log: Path, *, python: str = sys.executable):
+    def __init__(self, modules: list[str], log: str | os.PathLike, *, python: str = sys.executable):
+        import subprocess
+
         with open(log, "wb") as err:
             self.popen = subprocess.Popen(
                 [python, "-m", "agent.zygote", *modules, "--parent-pid", str(os.getpid())],
@@ -364,7 +366,7 @@ class Zygote:
             lines = []
         return f"zygote (pid {self.popen.pid}) {exit_text(rc)}" + (f": {lines[-1]}" if lines else "")
 
-    def spawn(self, module: str, argv: list[str], stdout: Path, stderr: Path, name: str = "") -> Forked:
+    def spawn(self, module: str, argv: list[str], stdout: str | os.PathLike, stderr: str | os.PathLike, name: str = "") -> Forked:
         """Fork ``python -m module argv`` with its output in ``stdout`` and ``stderr``;
         raises ZygoteError (one line) when the zygote refuses or is gone."""
         request = {"module": module, "argv": argv, "stdout": str(stdout), "stderr": str(stderr), "name": name}
@@ -388,6 +390,8 @@ class Zygote:
 
     def close(self) -> None:
         """End the zygote (it ends the children it still has first) and wait for it."""
+        import subprocess
+
         try:
             self.popen.stdin.close()
         except OSError:

@@ -204,3 +204,18 @@ def test_a_zygote_that_cannot_import_says_so_in_one_line(tmp_path):
             z.spawn("no_such_module_here", [], tmp_path / "o", tmp_path / "e")
     finally:
         z.close()
+
+
+def test_what_the_zygote_preimports_leaves_out_what_a_lockstep_agent_never_runs():
+    """Every forked agent carries the zygote's imports in its resident memory: the realtime
+    loop, statistics (with decimal, fractions, random), tomllib, subprocess and pathlib
+    (with urllib) are imported only where they are used."""
+    probe = (
+        "import sys; before = set(sys.modules); import agent.zygote, agent.__main__; "
+        "print(' '.join(sorted(set(sys.modules) - before)))"
+    )
+    loaded = set(subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split())
+    assert "agent.process" in loaded  # the probe sees the agent's own imports
+    unneeded = {"agent.realtime", "agent.rtfaults", "statistics", "decimal", "tomllib", "subprocess", "pathlib",
+                "urllib.parse"}
+    assert loaded & unneeded == set()
