@@ -172,20 +172,17 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
     worked out once; called as ``step(state, sensing, neighbour_estimates,
     neighbour_velocities, observed=None, present=None)`` with the arguments of :func:`agent_step`.
 
-    The arithmetic is the same, operation by operation, as composing the laws of
-    :mod:`agent.laws`; scalars are carried as Python floats (the same IEEE operations as on
-    numpy scalars, without their overhead).
+    It computes what composing the laws of :mod:`agent.laws` computes, on Python floats:
+    an agent has a handful of neighbours, and a numpy call on a 2-vector costs more than
+    the arithmetic it does (tested against the laws in ``tests/test_step.py``).
     """
     g = cfg.gains
     me, dt, compass = cfg.agent_id, cfg.dt, cfg.compass
     k_a, k_t, c_gain = g.k_a, g.k_t, g.c
-    d_sq = np.asarray(cfg.distances, dtype=float)
-    d_sq = d_sq * d_sq
-    n_est = cfg.n_estimates
+    d_sq = [d * d for d in cfg.distances]
     neg_alpha = [-a for a in g.alpha]
-    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
-    sign_observer = cfg.observer == "sign"
-    neg_alpha_col = np.array(neg_alpha)[:, None]
+    laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)  # rejects a bad kind or epsilon
+    observer, epsilon = cfg.observer, cfg.observer_epsilon
     leader = cfg.is_target_leader
     observes = not (leader and cfg.leader_estimates == "measured")
     flocking = cfg.law == "flocking"
@@ -193,8 +190,16 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
     v_max, w_max = cfg.v_max, cfg.w_max
     wrap, atan2, hypot, cos, sin = laws.wrap_angle, math.atan2, math.hypot, math.cos, math.sin
 
-    def feedthrough(est: np.ndarray) -> np.ndarray:
-        return est[0] if flocking else est[0] + k_t * est[1]
+    def direction(sx: float, sy: float) -> tuple[float, float]:
+        """sigma of :func:`agent.laws.create_observer_direction` for one signal."""
+        if observer == "sign":
+            return (sx > 0.0) - (sx < 0.0) + 0.0, (sy > 0.0) - (sy < 0.0) + 0.0
+        norm = hypot(sx, sy)
+        if observer == "boundary":
+            norm = max(norm, epsilon)
+        elif norm == 0.0:
+            return 0.0, 0.0
+        return sx / norm, sy / norm
 
     def step(
         state: AgentState,
@@ -204,61 +209,79 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         observed: np.ndarray | None = None,
         present: np.ndarray | None = None,
     ) -> StepResult:
+        est = state.estimates
+        own = est.tolist()  # K rows [x, y], working frame
+        nbr_est, nbr_vel = neighbour_estimates.tolist(), neighbour_velocities.tolist()
+        refs = None if sensing.references is None else sensing.references.tolist()
         if compass:
             heading = sensing.compass
-            rot_t = laws.rotation(heading).T
-            p_ij = -(sensing.rel_positions @ rot_t)
-            nbr_est, nbr_vel = neighbour_estimates, neighbour_velocities
-            refs = None if sensing.references is None else sensing.references @ rot_t
+            ch, sh = cos(heading), sin(heading)
+            # body-frame vectors turned into the compass frame: Rot(heading) r
+            p_ij = [(-(ch * x - sh * y), -(sh * x + ch * y)) for x, y in sensing.rel_positions.tolist()]
+            if refs is not None:
+                refs = [[ch * x - sh * y, sh * x + ch * y] for x, y in refs]
         else:
             heading = 0.0
-            p_ij = -sensing.rel_positions
-            nbr_est = _from_neighbours(cfg, sensing, neighbour_estimates)
-            nbr_vel = _from_neighbours(cfg, sensing, neighbour_velocities)
-            refs = sensing.references
-        z = np.einsum("ij,ij->i", p_ij, p_ij) - d_sq
+            p_ij = [(-x, -y) for x, y in sensing.rel_positions.tolist()]
+            # neighbour j's vectors turned from its frame into ours by theta_j - theta_i
+            turns = [(cos(a), sin(a)) for a in sensing.rel_headings.tolist()]
+            nbr_est = [[[c * x - s * y, s * x + c * y] for x, y in rows] for (c, s), rows in zip(turns, nbr_est)]
+            nbr_vel = [[c * x - s * y, s * x + c * y] for (c, s), (x, y) in zip(turns, nbr_vel)]
+        z = [px * px + py * py - dd for (px, py), dd in zip(p_ij, d_sq)]
         if present is not None:
-            p_ij, z, nbr_vel = p_ij[present], z[present], nbr_vel[present]
+            keep = present.tolist()
+            p_ij = [p for p, k in zip(p_ij, keep) if k]
+            z = [e for e, k in zip(z, keep) if k]
+            nbr_vel = [v for v, k in zip(nbr_vel, keep) if k]
         if observed is not None:
-            nbr_est = nbr_est[observed]
+            nbr_est = [rows for rows, k in zip(nbr_est, observed.tolist()) if k]
 
-        est = state.estimates
         if observes:
-            # consensus_sum for every estimated signal at once (the same sums, row by row)
-            s = nbr_est.shape[0] * est - nbr_est.sum(axis=0)
-            if refs is not None:
-                s = s + (est - refs)
-            if sign_observer:
-                est_rate = neg_alpha_col * np.sign(s)
-            else:
-                est_rate = np.empty_like(est)
-                for k in range(n_est):
-                    est_rate[k] = neg_alpha[k] * sigma(s[k])
+            # the consensus sum and the observer direction of every estimated signal
+            count = len(nbr_est)
+            est_rate = []
+            for r, (ox, oy) in enumerate(own):
+                sx = count * ox - sum(rows[r][0] for rows in nbr_est)
+                sy = count * oy - sum(rows[r][1] for rows in nbr_est)
+                if refs is not None:
+                    sx, sy = sx + (ox - refs[r][0]), sy + (oy - refs[r][1])
+                dx, dy = direction(sx, sy)
+                est_rate.append((neg_alpha[r] * dx, neg_alpha[r] * dy))
 
         if leader:
-            v_t, e_t = refs
-            u = k_t * e_t + v_t
+            (vtx, vty), (etx, ety) = refs
+            ux, uy = k_t * etx + vtx, k_t * ety + vty
         else:
-            u = -k_a * (z @ p_ij) + feedthrough(est)
-        ux, uy = u.tolist()
+            fx, fy = own[0] if flocking else (own[0][0] + k_t * own[1][0], own[0][1] + k_t * own[1][1])
+            ux = -k_a * sum(e * px for e, (px, _) in zip(z, p_ij)) + fx
+            uy = -k_a * sum(e * py for e, (_, py) in zip(z, p_ij)) + fy
 
         theta_tilde = 0.0 if ux == 0.0 and uy == 0.0 else wrap(heading - atan2(uy, ux))
         v = hypot(ux, uy) * cos(theta_tilde)
         if v_max is not None:
             v = min(max(v, -v_max), v_max)
-        own_velocity = np.array([v * cos(heading), v * sin(heading)])
+        vx, vy = v * cos(heading), v * sin(heading)
         if leader:
             # d/dt [v_T, e_T] = [a_T, v_T - p_n']
-            ref_rates = np.stack([_working_vectors(cfg, sensing, sensing.reference_rate), v_t - own_velocity])
+            ax, ay = sensing.reference_rate.tolist()
+            if compass:
+                ax, ay = ch * ax - sh * ay, sh * ax + ch * ay
+            ref_rates = [(ax, ay), (vtx - vx, vty - vy)]
 
         if paper_rate:
             if leader:
-                u_dot = ref_rates[0] + k_t * ref_rates[1]
+                dx, dy = ref_rates[0][0] + k_t * ref_rates[1][0], ref_rates[0][1] + k_t * ref_rates[1][1]
             else:
-                rel_vel = own_velocity - nbr_vel
-                along = np.einsum("ij,ij->i", p_ij, rel_vel)
-                u_dot = -k_a * (z @ rel_vel + 2.0 * (along @ p_ij)) + feedthrough(est_rate)
-            dx, dy = u_dot.tolist()
+                # d/dt of the formation term: -k_a sum_j (z_ij I + 2 p_ij p_ij^T)(p_i' - p_j')
+                sx = sy = 0.0
+                for e, (px, py), (nx, ny) in zip(z, p_ij, nbr_vel):
+                    rx, ry = vx - nx, vy - ny
+                    along = 2.0 * (px * rx + py * ry)
+                    sx += e * rx + along * px
+                    sy += e * ry + along * py
+                (gx, gy) = est_rate[0] if flocking else (est_rate[0][0] + k_t * est_rate[1][0],
+                                                         est_rate[0][1] + k_t * est_rate[1][1])
+                dx, dy = -k_a * sx + gx, -k_a * sy + gy
             norm_sq = ux * ux + uy * uy
             theta_d_rate = 0.0 if norm_sq == 0.0 else (ux * dy - uy * dx) / norm_sq
         elif state.has_history:
@@ -269,16 +292,21 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         w = -c_gain * theta_tilde + theta_d_rate
         if w_max is not None:
             w = min(max(w, -w_max), w_max)
-        next_est = est + dt * est_rate if observes else refs + dt * ref_rates
+        if observes:
+            next_est = [(ox + dt * rx, oy + dt * ry) for (ox, oy), (rx, ry) in zip(own, est_rate)]
+        else:
+            next_est = [(x + dt * rx, y + dt * ry) for (x, y), (rx, ry) in zip(refs, ref_rates)]
         if not compass:
-            # Carry frame-attached vectors into the next tick's body frame.
-            turn_back = laws.rotation(-w * dt).T
-            next_est = next_est @ turn_back
-            own_velocity = own_velocity @ turn_back
+            # Carry frame-attached vectors into the next tick's body frame: Rot(-w dt).
+            c, s = cos(w * dt), sin(w * dt)
+            next_est = [(c * x + s * y, c * y - s * x) for x, y in next_est]
+            vx, vy = c * vx + s * vy, c * vy - s * vx
 
+        next_est = np.array(next_est)
+        own_velocity = np.array((vx, vy))
         new_state = AgentState(next_est, own_velocity, theta_tilde, w, True)
         tick = sensing.tick
-        command = Command(me, tick, v, w, theta_tilde, u, est)
+        command = Command(me, tick, v, w, theta_tilde, np.array((ux, uy)), est)
         return StepResult(new_state, command, Estimate(me, tick + 1, next_est, own_velocity))
 
     return step

@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 
+from agent import laws
 from agent.config import AgentConfig, Gains
 from agent.step import AgentState, agent_step, initial_state
 from agent.wire import Sensing
@@ -108,3 +109,84 @@ def test_actuator_limits_are_applied_by_the_agent():
 def test_initial_state_uses_configured_estimates():
     cfg = config(initial_estimates=((0.5, -0.5),))
     np.testing.assert_allclose(initial_state(cfg, sensing()).estimates, [[0.5, -0.5]])
+
+
+def composed_laws(cfg: AgentConfig, state: AgentState, s: Sensing, nbr_est, nbr_vel, observed, present):
+    """One step written as the composition of :mod:`agent.laws`, the way the paper reads:
+    what the step must compute. Returns (u, theta~, v, w, next estimates, own velocity)."""
+    g = cfg.gains
+    if cfg.compass:
+        heading, rot_t = s.compass, laws.rotation(s.compass).T
+        p_ij, refs = -(s.rel_positions @ rot_t), None if s.references is None else s.references @ rot_t
+    else:
+        heading, p_ij, refs = 0.0, -s.rel_positions, s.references
+        turns = [laws.rotation(a) for a in s.rel_headings]
+        nbr_est = np.array([e @ r.T for e, r in zip(nbr_est, turns)])
+        nbr_vel = np.array([v @ r.T for v, r in zip(nbr_vel, turns)])
+    p_ij, nbr_vel = p_ij[present], nbr_vel[present]
+    z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances)[present])
+    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
+    est = state.estimates
+    rates = np.array([-a * sigma(laws.consensus_sum(est[k], nbr_est[observed][:, k], None if refs is None else refs[k]))
+                      for k, a in enumerate(g.alpha)])
+
+    def feedthrough(x):
+        return x[0] if cfg.law == "flocking" else x[0] + g.k_t * x[1]
+
+    leader = cfg.is_target_leader
+    u = g.k_t * refs[1] + refs[0] if leader else laws.formation_term(p_ij, z, g.k_a) + feedthrough(est)
+    theta_tilde = laws.heading_error(u, heading)
+    v = laws.clamp(laws.speed(u, theta_tilde), cfg.v_max)
+    own_vel = v * np.array([math.cos(heading), math.sin(heading)])
+    if leader:
+        rate = s.reference_rate @ rot_t if cfg.compass else s.reference_rate
+        ref_rates = np.array([rate, refs[0] - own_vel])
+    if cfg.theta_d_rate == "paper":
+        u_dot = ref_rates[0] + g.k_t * ref_rates[1] if leader else \
+            laws.formation_term_rate(p_ij, z, g.k_a, own_vel, nbr_vel) + feedthrough(rates)
+        theta_d_rate = laws.theta_d_rate_paper(u, u_dot)
+    elif state.has_history:
+        theta_d_rate = laws.theta_d_rate_backward(theta_tilde, state.prev_theta_tilde, state.prev_w, cfg.dt)
+    else:
+        theta_d_rate = 0.0
+    w = laws.clamp(laws.turn_rate(theta_tilde, theta_d_rate, g.c), cfg.w_max)
+    measured = leader and cfg.leader_estimates == "measured"
+    next_est = refs + cfg.dt * ref_rates if measured else est + cfg.dt * rates
+    if not cfg.compass:
+        back = laws.rotation(-w * cfg.dt).T
+        next_est, own_vel = next_est @ back, own_vel @ back
+    return u, theta_tilde, v, w, next_est, own_vel
+
+
+@pytest.mark.parametrize("law, leader_estimates", [("flocking", "measured"), ("target", "measured"), ("target", "observer")])
+@pytest.mark.parametrize("observer", ["sign", "unit", "boundary"])
+@pytest.mark.parametrize("compass", [False, True])
+@pytest.mark.parametrize("theta_d_rate", ["paper", "backward"])
+def test_the_step_computes_what_composing_the_laws_computes(law, leader_estimates, observer, compass, theta_d_rate):
+    rng = np.random.default_rng([len(law), len(observer), compass, len(theta_d_rate), len(leader_estimates)])
+    k = 1 if law == "flocking" else 2
+    for case in range(40):
+        m = int(rng.integers(1, 7))
+        pinned, limits = bool(case % 2), (None, None) if case % 3 else (0.4, 0.6)
+        cfg = config(neighbours=tuple(range(2, m + 2)), distances=tuple(rng.uniform(0.3, 2.0, m)), law=law,
+                     gains=Gains(k_a=1.3, c=2.5, alpha=tuple(rng.uniform(0.05, 0.5, k)), k_t=0.7),
+                     observer=observer, compass=compass, theta_d_rate=theta_d_rate, pinned=pinned,
+                     initial_estimates=((0.0, 0.0),) * k, v_max=limits[0], w_max=limits[1],
+                     leader_estimates=leader_estimates)
+        s = sensing(rel_positions=rng.standard_normal((m, 2)), rel_headings=rng.uniform(-3.0, 3.0, m),
+                    compass=float(rng.uniform(-3.0, 3.0)) if compass else None,
+                    references=rng.standard_normal((k, 2)) if pinned else None,
+                    reference_rate=rng.standard_normal(2) if pinned and law == "target" else None)
+        state = AgentState(rng.standard_normal((k, 2)), rng.standard_normal(2), 0.3, -0.2, has_history=case % 4 > 0)
+        nbr_est, nbr_vel = rng.standard_normal((m, k, 2)), rng.standard_normal((m, 2))
+        observed, present = rng.random(m) < 0.7, rng.random(m) < 0.8
+        given = (observed, present) if case % 5 else (None, None)
+        out = agent_step(cfg, state, s, nbr_est, nbr_vel, *given)
+        u, theta_tilde, v, w, next_est, own_vel = composed_laws(
+            cfg, state, s, nbr_est, nbr_vel, *(np.ones(m, bool) if g is None else g for g in given))
+        np.testing.assert_allclose(out.command.u, u, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose([out.command.theta_tilde, out.command.v, out.command.w], [theta_tilde, v, w],
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.state.estimates, next_est, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.state.velocity, own_vel, rtol=1e-12, atol=1e-12)
+        assert out.estimate.estimates is out.state.estimates and out.command.estimates is state.estimates

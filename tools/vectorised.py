@@ -131,10 +131,8 @@ class Swarm:
         body = _rotate(world_vectors, c[:, None], -s[:, None])
         if not self.scenario.compass:
             return body
-        rot = np.empty((theta.size, 2, 2))
-        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
-        # body @ Rot^T through the transposed view, the product the agents compute
-        return np.matmul(body, rot.transpose(0, 2, 1))
+        # Rot(theta) body, component by component as the agents compute it
+        return _rotate(body, c[:, None], s[:, None])
 
     def start(self, world: WorldModel, tick: int = 0) -> None:
         """The target leader's initial estimates from its first measurements."""
