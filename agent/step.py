@@ -215,7 +215,9 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         refs = None if sensing.references is None else sensing.references.tolist()
         if compass:
             heading = sensing.compass
-            ch, sh = cos(heading), sin(heading)
+            # numpy's cos and sin, as the world's: the round trip body -> compass frame of a
+            # reference then cancels exactly where it should (the sign observer sees zeros)
+            ch, sh = float(np.cos(heading)), float(np.sin(heading))
             # body-frame vectors turned into the compass frame: Rot(heading) r
             p_ij = [(-(ch * x - sh * y), -(sh * x + ch * y)) for x, y in sensing.rel_positions.tolist()]
             if refs is not None:

@@ -37,6 +37,7 @@ class WorldModel:
         ends = np.cumsum([len(nb) for nb in self.neighbours]).tolist()
         self._arcs = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]  # agent i's arcs
         self.pinned = np.array([i + 1 in scenario.pinned for i in range(scenario.n)])
+        self._pinned = self.pinned.tolist()
         self.target = None if scenario.target is None else scenario.target.start(self.poses, scenario.dt)
 
     def time(self, tick: int) -> float:
@@ -94,14 +95,15 @@ class WorldModel:
         poses, src, dst = self.poses, self._src, self._dst
         theta = poses[:, 2]
         c, s = np.cos(theta)[src], np.sin(theta)[src]
-        x = poses[dst, 0] - poses[src, 0]
-        y = poses[dst, 1] - poses[src, 1]
-        rel_body = np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+        offsets = poses[dst] - poses[src]
+        x, y = offsets[:, 0], offsets[:, 1]
+        rel_body = np.empty((src.size, 2))
+        rel_body[:, 0] = c * x + s * y
+        rel_body[:, 1] = -s * x + c * y
         rel_heading = wrap_angles(theta[dst] - theta[src])
         compass = self.scenario.compass
         out = []
-        for i, (heading, arcs) in enumerate(zip(theta.tolist(), self._arcs)):
-            pinned = self.pinned[i]
+        for i, (heading, arcs, pinned) in enumerate(zip(theta.tolist(), self._arcs, self._pinned)):
             out.append(
                 Sensing(
                     tick=tick,
