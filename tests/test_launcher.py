@@ -1,14 +1,17 @@
 """Real processes, real Zenoh sessions on loopback."""
 
+import fcntl
 import json
 import os
 import signal
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
 from tests.conftest import pid_of, project_processes, shortened
-from tools.launcher import _ephemeral_start, free_port, launch_run
+from tools.launcher import PortClaim, _ephemeral_start, free_port, launch_run
 from tools.reference import run_reference
 from world.scenario import parse_scenario, scenario_to_toml
 
@@ -232,3 +235,68 @@ def test_sigterm_to_the_launcher_leaves_nothing(tmp_path):
     with open(tmp_path / "run" / "log.msgpack", "rb") as f:
         records = list(msgpack.Unpacker(f))
     assert records and [r["tick"] for r in records] == list(range(len(records)))
+
+
+def claim_is_free(path: Path) -> bool:
+    """Whether nobody holds the port claim at ``path`` (tried without waiting)."""
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return True
+
+
+def test_a_port_claim_waits_for_the_one_before_it(tmp_path):
+    path = tmp_path / "ports.lock"
+    first = PortClaim(path)
+    taken = threading.Event()
+
+    def second():
+        PortClaim(path).release()
+        taken.set()
+
+    thread = threading.Thread(target=second)
+    thread.start()
+    try:
+        assert not taken.wait(0.3)  # blocked while the first is held
+        assert not claim_is_free(path)
+    finally:
+        first.release()
+    assert taken.wait(10.0)
+    thread.join()
+    assert claim_is_free(path) and not first.held
+
+
+def test_a_run_picks_its_ports_under_the_claim_and_frees_it_once_it_goes(paper, tmp_path, monkeypatch):
+    """Two runs starting at once could pick the same free ports before either binds them;
+    each launch picks under the host's port claim and frees it once its processes run."""
+    path = tmp_path / "ports.lock"
+    monkeypatch.setattr("tools.launcher.PORT_CLAIM", path)
+    out = tmp_path / "run"
+    free_while_going = []
+
+    def on_status(status):
+        if not free_while_going:
+            free_while_going.append(claim_is_free(path))
+
+    held = PortClaim()
+    results = []
+    thread = threading.Thread(target=lambda: results.append(
+        launch_run(shortened(paper, 2.0), "paper-flocking", out, on_status=on_status)))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while not (out / "agents").is_dir() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert (out / "agents").is_dir()
+        thread.join(0.3)
+        assert thread.is_alive()
+        assert not (out / "connect.json").exists()  # no ports picked while another start-up holds the claim
+    finally:
+        held.release()
+        thread.join()  # the run ends (and its processes) whatever the test found
+    assert results[0].ok, results[0].failure
+    assert free_while_going == [True]
+    assert claim_is_free(path)

@@ -311,16 +311,15 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
     Returns the world's measurements plus ``agents`` (each agent's summary) and ``wall_s``.
     Raises CeilingError when a process fails; every process of the run has ended by then.
     """
-    from tools.launcher import Child, _end_all, free_port, link_args, loopback_endpoints, new_run_id, start_child
+    from tools.launcher import (
+        Child, PortClaim, _end_all, free_port, link_args, loopback_endpoints, new_run_id, start_child,
+    )
     from world.serve import graph_links
 
     run_id = new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    world_port = free_port()
-    world_ep = f"tcp/127.0.0.1:{world_port}"
-    links = graph_links(scenario, [world_ep], loopback_endpoints(range(1, scenario.n + 1), taken={world_port}))
     me = str(os.getpid())
     children: list[Child] = []
     zygote: Zygote | None = None
@@ -330,7 +329,11 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
         return children[-1]
 
     start = time.perf_counter()
+    claim = PortClaim()  # held for the whole run (see tools.launcher.PortClaim): it reports nothing until its end
     try:
+        world_port = free_port()
+        world_ep = f"tcp/127.0.0.1:{world_port}"
+        links = graph_links(scenario, [world_ep], loopback_endpoints(range(1, scenario.n + 1), taken={world_port}))
         world = spawn(
             "world",
             ["world", "--scenario", scenario_source, "--run-id", run_id, "--out", str(out / "metrics.json"),
@@ -347,6 +350,7 @@ def run_ceiling(scenario, scenario_source: str, out: Path, *, python: str = sys.
     except KeyboardInterrupt:
         failure = "interrupted"
     finally:
+        claim.release()
         _end_all(children)
         if zygote is not None:
             zygote.close()

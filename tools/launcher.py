@@ -11,6 +11,7 @@ on Ctrl-C, not when a child fails, not when the launcher itself is killed.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import queue
@@ -19,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +43,7 @@ EXIT_GRACE_S = 10.0
 TERM_GRACE_S = 3.0
 LOSS_REPORT_S = 3.0  # on_agent_loss = "continue": how long an agent's exit may wait for the world's word
 NOTICE_S = 5.0  # after the world failed: how long its agents have to notice and end by themselves
+PORT_CLAIM = Path(tempfile.gettempdir()) / "zflock-ports.lock"
 
 
 @dataclass
@@ -64,6 +67,34 @@ class RunResult:
     metrics: dict
     failure: str = ""
     children: list[Child] = field(default_factory=list)
+
+
+class PortClaim:
+    """Serialises the start-up of the local runs of one host.
+
+    A run picks free ports for its world and its agents, and its processes bind them a
+    moment later; a run starting at the same time could pick the same ones in between and
+    fail to listen. The claim (an exclusive flock on ``path``, which every launch of this
+    host opens) is taken before the ports are picked and released once they are bound (the
+    run goes) or the run ends; the kernel drops it with the process that held it. Where the
+    file cannot be opened (another user's, read-only), runs start unserialised as before.
+    """
+
+    def __init__(self, path: Path | None = None):
+        try:
+            self._file = open(path or PORT_CLAIM, "a")
+        except OSError:
+            self._file = None
+            return
+        fcntl.flock(self._file, fcntl.LOCK_EX)
+
+    @property
+    def held(self) -> bool:
+        return self._file is not None and not self._file.closed
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the file drops the flock
 
 
 def free_port() -> int:
@@ -168,12 +199,8 @@ def launch_run(
     (out / "agents").mkdir(exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    port = port or free_port()
-    world_ep = f"tcp/127.0.0.1:{port}"
     graph_only = not agent_connect
     gossip_args = ["--no-gossip"] if graph_only else []
-    agent_eps = loopback_endpoints(range(1, scenario.n + 1), taken={port}) if graph_only else {}
-    links = graph_links(scenario, [world_ep], agent_eps) if graph_only else {}
     me = str(os.getpid())
     start = time.perf_counter()
     children: list[Child] = []
@@ -198,9 +225,18 @@ def launch_run(
         plan_path = out / "faults.toml"
         plan_path.write_text(plan_to_toml(scenario.faults.with_seed(scenario.seed)))
         fault_args = ["--faults", str(plan_path)]
-    info = {"run_id": run_id, "connect": [world_ep]} | ({"agents": agent_eps} if graph_only else {})
-    (out / "connect.json").write_text(json.dumps(info))
     links_args = ["--agent-links", str(out / "connect.json"), *gossip_args] if graph_only else []
+    claim = PortClaim()  # released once the run goes: its processes have bound their ports by then
+    try:
+        port = port or free_port()
+        world_ep = f"tcp/127.0.0.1:{port}"
+        agent_eps = loopback_endpoints(range(1, scenario.n + 1), taken={port}) if graph_only else {}
+        links = graph_links(scenario, [world_ep], agent_eps) if graph_only else {}
+        info = {"run_id": run_id, "connect": [world_ep]} | ({"agents": agent_eps} if graph_only else {})
+        (out / "connect.json").write_text(json.dumps(info))
+    except BaseException:
+        claim.release()
+        raise
     try:
         world = spawn(
             "world",
@@ -242,7 +278,8 @@ def launch_run(
             codec = Codec(run_id, scenario.n_estimates)
             tr.subscribe(Keys(run_id).status(), lambda key, payload: statuses.put(payload))
             failure = _supervise(children, world, statuses, codec, on_status, servers, exits if realtime else None,
-                                 tolerate_agent_loss=scenario.liveness.on_agent_loss == "continue")
+                                 tolerate_agent_loss=scenario.liveness.on_agent_loss == "continue",
+                                 on_going=claim.release)
             if realtime and world.popen.poll() not in (None, 0):
                 _let_agents_leave(children, servers, exits)
     except ZygoteError as exc:
@@ -250,6 +287,7 @@ def launch_run(
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C): every process of the run was ended"
     finally:
+        claim.release()
         # the zygote last: it reports how its children ended
         _end_all([c for c in children if zygote is None or c.popen is not zygote.popen])
         if zygote is not None:
@@ -260,7 +298,7 @@ def launch_run(
 
 
 def _supervise(children, world: Child, statuses, codec: Codec, on_status, servers=(), exits=None,
-               tolerate_agent_loss=False) -> str:
+               tolerate_agent_loss=False, on_going: Callable[[], None] = lambda: None) -> str:
     """Wait for the world to finish and the agents to exit; '' or what went wrong.
 
     Agents exit 0 only after the world's STOP, so any non-zero exit is a failure, except:
@@ -282,6 +320,8 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
             payload = statuses.get(timeout=POLL_S)
             kind, _, _, body = codec.decode(payload)
             if kind is Kind.STATUS:
+                if not going:
+                    on_going()
                 going = True
                 newly = {f"agent {i}" for i in body.get("lost_agents", ())} - lost
                 lost.update(newly)
