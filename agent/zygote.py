@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import importlib
 import json
 import os
@@ -237,6 +238,16 @@ class _Server:
             self.reply({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
 
 
+def _return_free_memory() -> None:
+    """Give the heap pages the imports freed back to the kernel (glibc's malloc_trim): every
+    forked child would carry them in its resident memory. No-op without glibc."""
+    gc.collect()
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _signal_group(pid: int, sig: int) -> None:
     try:
         os.killpg(pid, sig)
@@ -262,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if callable(getattr(module, "main", None)):
             entries[name] = module.main
+    _return_free_memory()
     # the pipes to the parent move off fds 0 and 1, which children and stray prints reuse
     requests, replies = os.dup(0), os.dup(1)
     null = os.open(os.devnull, os.O_RDONLY)
