@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,14 @@ def project_processes(parent: int | None = None) -> list[str]:
         if "--parent-pid" in words and words[words.index("--parent-pid") + 1 :][:1] == wanted:
             found.append(f"{entry.name}: {' '.join(words)}")
     return found
+
+
+def with_ctrl_c(command: list[str]) -> list[str]:
+    """``command`` run with SIGINT at its default, so Ctrl-C (SIGINT) reaches it as it does
+    from a terminal: a process started from a background job inherits SIGINT ignored, and a
+    test interrupting it would wait for nothing. The command replaces the wrapper (same pid)."""
+    reset = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); os.execvp(sys.argv[1], sys.argv[1:])"
+    return [sys.executable, "-c", reset, *command]
 
 
 def children_of(parent: int) -> list[int]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from tests.conftest import children_of, project_processes
+from tests.conftest import children_of, project_processes, with_ctrl_c
 from tools.cli import app
 
 runner = CliRunner()
@@ -77,7 +77,8 @@ def test_real_subprocess_run_and_reference(tmp_path):
 def test_ctrl_c_ends_every_process(tmp_path):
     long_run = tmp_path / "long.toml"
     long_run.write_text(SHORT.read_text().replace("duration = 2.0", "duration = 600.0"))
-    proc = subprocess.Popen([ZFLOCK, "run", str(long_run), "--out", str(tmp_path / "run")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(with_ctrl_c([ZFLOCK, "run", str(long_run), "--out", str(tmp_path / "run")]),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # wait (bounded) until the world and all five agents exist, then interrupt
         deadline = time.monotonic() + 60

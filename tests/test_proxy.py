@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from agent.faults import LinkFates
-from tests.conftest import shortened
+from tests.conftest import shortened, with_ctrl_c
 from tools.launcher import launch_run
 from tools.proxy import (
     Endpoint,
@@ -239,8 +239,8 @@ def test_proxy_command_line_reports_and_stops_on_ctrl_c():
     zflock = Path(sys.executable).with_name("zflock")
     receiver = udp_socket()
     proc = subprocess.Popen(
-        [str(zflock), "proxy", "--listen", f"udp/{LOOPBACK}:0", "--to", f"udp/{LOOPBACK}:{receiver.getsockname()[1]}",
-         "--loss", "50%", "--delay", "1ms", "--stats-every", "0.2s"],
+        with_ctrl_c([str(zflock), "proxy", "--listen", f"udp/{LOOPBACK}:0", "--to",
+                     f"udp/{LOOPBACK}:{receiver.getsockname()[1]}", "--loss", "50%", "--delay", "1ms", "--stats-every", "0.2s"]),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
     try:
