@@ -95,9 +95,12 @@ def main(argv: list[str] | None = None) -> int:
             silence_s = silence_s or plan.get("silence_s")
             if fault_plan is None and plan.get("faults"):
                 fault_plan = parse_fault_text(plan["faults"], f"the fault plan served to agent {args.id}")
-            if "links" in plan:
+            if "links" in plan and args.mode != "client":
                 # a run linked along its graph: the agent's own port and its links to the
-                # world and its lower neighbours (higher ones reconnect to that port)
+                # world and its lower neighbours (higher ones reconnect to that port). A
+                # client keeps its one link to the world, which routes for it: a client
+                # accepts no sessions, and a listener it cannot use costs Zenoh's acceptor
+                # threads a tenth of a core each while neighbours keep dialling it.
                 links = plan["links"]
                 conf = zenoh_config(args.mode, listen=links["listen"], connect=links["connect"],
                                     config_file=args.zenoh_config, gossip=False, connect_wait_s=args.wait)

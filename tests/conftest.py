@@ -38,6 +38,31 @@ def with_ctrl_c(command: list[str]) -> list[str]:
     return [sys.executable, "-c", reset, *command]
 
 
+def tcp_sockets(pid: int) -> dict[str, set]:
+    """The IPv4 TCP sockets process ``pid`` holds, from /proc (its socket inodes matched in
+    /proc/PID/net/tcp): ``listen``, the local ports it listens on, and ``established``,
+    (local port, remote port) of each connection."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found: dict[str, set] = {"listen": set(), "established": set()}
+    for line in Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        local, remote, state, inode = int(fields[1].split(":")[1], 16), int(fields[2].split(":")[1], 16), fields[3], fields[9]
+        if inode not in inodes:
+            continue
+        if state == "0A":
+            found["listen"].add(local)
+        elif state == "01":
+            found["established"].add((local, remote))
+    return found
+
+
 def children_of(parent: int) -> list[int]:
     """Pids of the live processes a launcher with pid ``parent`` started."""
     return [int(line.split(":", 1)[0]) for line in project_processes(parent)]

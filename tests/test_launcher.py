@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.conftest import pid_of, project_processes, shortened
+from tests.conftest import pid_of, project_processes, shortened, tcp_sockets
 from tools.launcher import PortClaim, _ephemeral_start, free_port, launch_run
 from tools.reference import run_reference
 from world.scenario import parse_scenario, scenario_to_toml
@@ -91,26 +91,6 @@ box = [[-0.5, 1.0], [-0.5, 1.0]]
 """
 
 
-def tcp_connections(pid: int) -> set[tuple[int, int]]:
-    """(local port, remote port) of every ESTABLISHED TCP connection on 127.0.0.1 that
-    process ``pid`` holds, from /proc (its socket inodes matched in /proc/PID/net/tcp)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    found = set()
-    for line in Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]:
-        fields = line.split()
-        local, remote, state, inode = fields[1], fields[2], fields[3], fields[9]
-        if state == "01" and inode in inodes:
-            found.add((int(local.split(":")[1], 16), int(remote.split(":")[1], 16)))
-    return found
-
-
 def test_eight_agents_two_v0_agents_equal_reference_linked_along_their_graph_only(tmp_path):
     scenario = parse_scenario(EIGHT, "eight.toml")
     assert (scenario.n, scenario.a, scenario.pinned) == (8, 13, (2, 7))
@@ -120,7 +100,7 @@ def test_eight_agents_two_v0_agents_equal_reference_linked_along_their_graph_onl
         if status["tick"] > 50 and not linked:
             roles = ["world"] + [f"agent {i}" for i in range(1, scenario.n + 1)]
             pids = {role: pid_of(role) for role in roles} | {"launcher": os.getpid()}
-            ends = {conn: role for role, pid in pids.items() for conn in tcp_connections(pid)}
+            ends = {conn: role for role, pid in pids.items() for conn in tcp_sockets(pid)["established"]}
             # the other end of a connection (a, b) is the process holding (b, a)
             for conn, role in ends.items():
                 linked.setdefault(role, []).append(ends.get(conn[::-1], f"port {conn[1]}"))

@@ -20,7 +20,7 @@ import pytest
 from agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
 from agent.step import agent_step, initial_state, rejoined_state
 from agent.wire import Sensing
-from tests.conftest import pid_of, project_processes, shortened
+from tests.conftest import pid_of, project_processes, shortened, tcp_sockets
 from tests.deploy_procs import end_all, log_tail, spawn
 from tools.cli import _liveness_summary, console
 from tools.launcher import launch_run
@@ -210,7 +210,10 @@ def _about(events, peer, since):
     return [e for e in events if e["peer"] == peer and e["wall"] >= since]
 
 
-def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_the_formation(settled, tmp_path):
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_the_formation(settled, tmp_path, mode):
+    """A peer replacement takes agent 3's port and links to the world and its neighbours; a
+    client (a robot's default) keeps its one link to the world, which routes for it."""
     run = _Run(settled, tmp_path)
     replacement = None
     try:
@@ -222,9 +225,11 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
         for j in (1, 2, 4):  # its neighbours
             run.wait_for_log(f"agent {j}", "neighbour 3 crashed")
         endpoint = json.loads((run.out / "connect.json").read_text())["connect"][0]
-        replacement = spawn(["-m", "agent", "--id", "3", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"],
+        zenoh_args = ["--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
+        replacement = spawn(["-m", "agent", "--id", "3", "--connect", endpoint, *zenoh_args],
                             tmp_path / "replacement", "agent_3")
         run.wait_for_log("world", "agent 3 back", 60.0)  # its start-up: imports, a Zenoh session
+        sockets = tcp_sockets(replacement.pid)
         result = run.finish()
         assert replacement.wait(30) == 0, log_tail(tmp_path / "replacement")
     finally:
@@ -260,6 +265,13 @@ def test_a_killed_agent_is_seen_at_once_held_still_and_its_replacement_rejoins_t
     report = m["realtime"]["agents"]["3"]["report"]
     assert report is not None and report["steps"] > 0  # the replacement's REPORT
     assert "observer started from neighbours [1, 2, 4]" in (tmp_path / "replacement" / "agent_3.log").read_text()
+    info = json.loads((run.out / "connect.json").read_text())
+    world_port, own_port = (int(ep.rsplit(":", 1)[1]) for ep in (endpoint, info["agents"]["3"]))
+    if mode == "peer":
+        assert sockets["listen"] == {own_port}
+        assert world_port in {remote for _, remote in sockets["established"]}
+    else:
+        assert sockets["listen"] == set() and {remote for _, remote in sockets["established"]} == {world_port}
 
     series = np.load(run.out / "series.npz")
     t = series["t"]
