@@ -125,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                     with AgentFaults(cfg.agent_id, cfg.neighbours, cfg.run_id, cfg.n_estimates, fault_plan,
                                      transport) as rt_faults:
                         report = run_realtime_agent(
-                            cfg, rt_faults.transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25
+                            cfg, rt_faults.transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25,
+                            max_age_s=rt_faults.max_age_s,
                         )
                         rt_faults.send_ledger()
                     summary = {"steps": report.steps, "realtime": report.totals}

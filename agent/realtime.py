@@ -33,11 +33,13 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from agent.body import Body
 from agent.config import AgentConfig
+from agent.faults import TICK_EPS
 from agent.liveness import PeerWatch
 from agent.process import AgentError
 from agent.step import create_agent_step, initial_state, outgoing_estimate, rejoined_state
@@ -217,6 +219,7 @@ def run_realtime_agent(
     silence_s: float = 0.25,
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
+    max_age_s: Callable[[], float | None] = lambda: None,
 ) -> RealtimeReport:
     """Run one agent at its own rate 1/cfg.dt until the world says STOP.
 
@@ -230,6 +233,13 @@ def run_realtime_agent(
         The loop halts the body instead of stepping when its newest measurement is older, s.
     silence_s : float
         A neighbour not heard for longer is frozen: left out of the sums until heard again, s.
+    max_age_s : callable
+        The fault plan's age bound in force (``staleness = "max_age"``), s, or None
+        (hold-last), asked at every step: a neighbour whose newest estimate was computed
+        from a measurement more than this much older than the one the step uses is left
+        out of the observer sum (its velocity still enters the theta_d rate), as in
+        lockstep (:mod:`agent.inbox`). Counted per neighbour in the REPORT
+        (``left_out_stale``).
 
     A neighbour whose token drops and that is silent for 1.2 control periods has crashed
     (see agent.liveness) and is left out the same way. A world that crashed halts the
@@ -301,6 +311,7 @@ def run_realtime_agent(
     # the agent held the run's last measurement come after the world's end (see below)
     overruns: list[tuple[int, int]] = []
     step_cpu = 0.0
+    left_out_stale: Counter = Counter()  # neighbour -> steps its estimate was too old to use
     cpu_start = time.process_time()
     next_deadline = time.monotonic()
     previous_start = None
@@ -332,16 +343,25 @@ def run_realtime_agent(
             compute, sensing_tick, ages = 0.0, -1, [0] * len(neighbours)
         else:
             t0, c0 = time.perf_counter(), time.thread_time()
+            # world ticks between the measurement each estimate was computed from and this one
+            ages = [sensing.tick - (e.tick - 1) if e is not None else -1 for e in received]
+            observed = present
+            max_age = max_age_s()
+            if max_age is not None and sensing.tick > 0:
+                world_dt = sensing.t / sensing.tick  # a measurement's time is its tick times the world's period
+                bound = max_age / world_dt + TICK_EPS  # ticks, as lockstep's Faults.max_age_ticks
+                fresh = np.array([e is not None and age <= bound for e, age in zip(received, ages)], dtype=bool)
+                observed = present & fresh
+                left_out_stale.update(j for j, p, f in zip(neighbours, present, fresh) if p and not f)
             nbr_est, nbr_vel = _neighbour_arrays(cfg, received)
-            keep = None if present.all() else present
-            result = control_step(state, sensing, nbr_est, nbr_vel, observed=keep, present=keep)
+            result = control_step(state, sensing, nbr_est, nbr_vel, observed=None if observed.all() else observed,
+                                  present=None if present.all() else present)
             compute = time.perf_counter() - t0
             step_cpu += time.thread_time() - c0
             send_estimate(codec.estimate(result.estimate))
             body.drive(result.command)
             state = result.state
             sensing_tick = sensing.tick
-            ages = [sensing.tick - (e.tick - 1) if e is not None else -1 for e in received]
         period_s = 0.0 if previous_start is None else start - previous_start
         if batch.add(step, period_s, start - next_deadline, compute, sensing_tick, ages):
             send_command(codec.timing(batch.flush()))
@@ -375,6 +395,7 @@ def run_realtime_agent(
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "rejected": dict(report.rejected),
         "liveness": [e.to_dict() for e in box.neighbours.events],
+        "left_out_stale": {str(j): n for j, n in sorted(left_out_stale.items())},
     }
     send_command(codec.report(me, report.totals))
     return report

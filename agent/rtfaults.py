@@ -336,6 +336,12 @@ class AgentFaults(RealtimeFaults):
         self._send = transport.publisher(keys.command(agent_id))
         transport.subscribe(keys.fault_changes(), self._on_change)
 
+    def max_age_s(self) -> float | None:
+        """The plan's bound on the age of a neighbour's estimate (``staleness = "max_age"``)
+        in force now, s; None: hold-last."""
+        plan = self.plan
+        return plan.max_age if plan.staleness == "max_age" else None
+
     def on_data(self, channel: str, payload: bytes) -> None:
         if channel == "sense" and self.clock.origin is None:
             arrival = time.monotonic()

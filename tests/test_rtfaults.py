@@ -219,3 +219,43 @@ def test_a_change_an_agent_never_acknowledges_is_answered_with_it_named(monkeypa
     info = replies[0][1]
     assert info["acknowledged_by"] == [1] and info["not_acknowledged"] == [2]
     assert world.epochs[-1]["acknowledged_by"] == [1]
+
+
+STALE = """[faults]
+seed = 3
+staleness = "max_age"
+max_age = 0.15
+[[faults.link]]
+links = [[1, 2]]
+delay = { model = "constant", value = 0.4 }
+"""
+
+
+def test_max_age_leaves_a_late_neighbour_out_of_the_observer_sum_in_realtime(paper, tmp_path):
+    """Agent 2 gets agent 1's estimates 0.4 s late, older than the plan's 0.15 s bound: it
+    leaves them out of its observer sum at every step it computes, and only those."""
+    source, plan = tmp_path / "s.toml", tmp_path / "stale.toml"
+    source.write_text(scenario_to_toml(shortened(paper, 3.0)))
+    plan.write_text(STALE)
+    out = tmp_path / "run"
+    proc = subprocess.run([ZFLOCK, "run", str(source), "--clock", "realtime", "--faults", str(plan), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
+    assert "max_age" not in proc.stderr  # applied, so nothing to warn about
+    m = json.loads((out / "metrics.json").read_text())
+    reports = {i: a["report"] for i, a in m["realtime"]["agents"].items()}
+    computed = reports["2"]["steps"] - reports["2"]["halts"]
+    assert computed > 30  # about 30 Hz for 3 s, less the start-up halts
+    left_out = reports["2"]["left_out_stale"]
+    # nearly every computed step left agent 1 out as stale; the few others are the first
+    # ones, before its first (late) estimate, while agent 2 took it for frozen (silent
+    # longer than silence_s), which leaves it out of every sum anyway
+    assert left_out.get("1", 0) >= 0.9 * computed, (left_out, computed)
+    # fresh links (a 30 Hz neighbour's estimate is some 33 ms old) stay in the sum
+    others = {(i, j): n for i, r in reports.items() for j, n in r["left_out_stale"].items() if (i, j) != ("2", "1")}
+    assert sum(others.values()) <= 0.05 * sum(r["steps"] for r in reports.values()), others
+    # the record agrees: what agent 2 used from agent 1 was older than the bound
+    timing = np.load(out / "realtime.npz")
+    column = list(paper.neighbours(1) + 1).index(1)
+    used = timing["agent2_sensing_tick"] > 0
+    assert np.median(timing["agent2_neighbour_age_s"][used, column]) > 0.3

@@ -170,9 +170,6 @@ def run(
         except ScenarioError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
-    if (s.clock == "realtime" or tracker) and s.faults is not None and s.faults.staleness == "max_age":
-        typer.echo('warning: faults.staleness: "max_age" is not applied under the realtime clock '
-                   "(its agents use the newest estimate of each neighbour, however old)", err=True)
     folder = _out(out, s)
     if hosts is not None:
         if tracker:
