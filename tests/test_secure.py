@@ -5,16 +5,19 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from typer.testing import CliRunner
 
 from agent.transport import zenoh_config
 from agent.wire import Codec, Kind, WireError
 from tests.deploy_procs import end_all, log_tail, read_line, spawn
 from tests.test_launcher import EXACT
+from tools.cli import app
 from tools.launcher import free_port
 from tools.reference import run_reference
 from tools.router import READY_LINE
@@ -172,3 +175,39 @@ def test_processes_without_credentials_cannot_publish_what_the_world_or_an_agent
     forged = [m for m in world.accepted + agent1.accepted if m[2] == 666.0 or m[0].endswith("/3")]
     assert forged == []
     assert {m[1] for m in world.accepted} == {2} and {m[1] for m in agent1.accepted} == {2}
+
+
+CUT_ONE_LINK = '[faults]\nseed = 5\n[[faults.link]]\nlinks = [[1, 2]]\nloss = { model = "bernoulli", p = 0.5 }\n'
+
+
+def test_live_fault_control_under_tls_takes_the_worlds_certificate(secure_router, tmp_path):
+    """`zflock fault` reaches a world started by `zflock world` behind the TLS + ACL router
+    with the world's client preset; with an agent's certificate its requests are refused."""
+    files, endpoint, _ = secure_router
+    scenario, plan, out = tmp_path / "long.toml", tmp_path / "plan.toml", tmp_path / "run"
+    scenario.write_text(Path("tests/short.toml").read_text().replace("duration = 2.0", "duration = 600.0"))
+    plan.write_text(CUT_ONE_LINK)
+    logs = tmp_path / "logs"
+    procs = [spawn(["-m", "tools.cli", "world", str(scenario), "--out", str(out), "--run-id", "rtlsfault",
+                    "--connect", endpoint, "--zenoh-config", str(files["world"])], logs, "world")]
+    try:
+        for i in range(1, 6):
+            procs.append(spawn(["-m", "tools.cli", "agent", "--id", str(i), "--connect", endpoint,
+                                "--zenoh-config", str(files[f"agent-{i}"])], logs, f"agent_{i}"))
+        deadline = time.monotonic() + 60.0
+        while not (out / "run.json").exists():  # written when the world starts
+            assert time.monotonic() < deadline and procs[0].poll() is None, log_tail(logs)
+            time.sleep(0.05)
+        runner = CliRunner()
+        as_world = ["--connect", endpoint, "--zenoh-config", str(files["world"])]
+        changed = runner.invoke(app, ["fault", "set", str(out), str(plan), *as_world])
+        assert changed.exit_code == 0, changed.output + log_tail(logs)
+        assert "in force from tick" in " ".join(changed.output.split())  # the console wraps long lines
+        shown = runner.invoke(app, ["fault", "show", str(out), *as_world])
+        assert shown.exit_code == 0 and "bernoulli" in shown.output, shown.output
+        refused = runner.invoke(app, ["fault", "show", str(out), "--connect", endpoint,
+                                      "--zenoh-config", str(files["agent-1"])])
+        assert refused.exit_code == 1 and "no answer within" in refused.output, refused.output
+        assert all(p.poll() is None for p in procs), log_tail(logs)  # the run went on throughout
+    finally:
+        end_all(procs)

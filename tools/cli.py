@@ -376,14 +376,20 @@ app.add_typer(fault_app, name="fault")
 RunDirArg = Annotated[Path, typer.Argument(help="the run folder of a running `zflock run` (its --out)")]
 TickOpt = Annotated[Optional[int], typer.Option("--tick", min=0, help="apply from this tick (default: the next one; realtime: now)")]
 AtOpt = Annotated[Optional[float], typer.Option("--at", min=0.0, help="apply from this simulated time (realtime: run time), s")]
+FaultConnectOpt = Annotated[Optional[list[str]], typer.Option(
+    "--connect", help="the run's Zenoh endpoint (default: the run folder's connect.json; required for a `zflock world` folder)")]
+FaultConfigOpt = Annotated[Optional[Path], typer.Option(
+    "--zenoh-config", exists=True, dir_okay=False, help="Zenoh json5 config to connect with (TLS + ACL: the world's client preset)")]
 
 
-def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None) -> dict:
+def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: int | None = None, at: float | None = None,
+                   connect: list[str] | None = None, zenoh_config: Path | None = None) -> dict:
     from agent.faults import FaultPlanError
     from tools.faultctl import FaultControlError, request
 
     try:
-        reply = request(run_dir, action, plan, tick=tick, at_s=at)
+        reply = request(run_dir, action, plan, tick=tick, at_s=at, connect=connect or None,
+                        zenoh_config_file=None if zenoh_config is None else str(zenoh_config))
     except FaultPlanError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
@@ -398,17 +404,19 @@ def _fault_request(run_dir: Path, action: str, plan: Path | None = None, tick: i
 
 @fault_app.command("set")
 def fault_set(run_dir: RunDirArg, plan: Annotated[Path, typer.Argument(help="fault plan TOML ([faults] table)")],
-              tick: TickOpt = None, at: AtOpt = None) -> None:
+              tick: TickOpt = None, at: AtOpt = None, connect: FaultConnectOpt = None,
+              zenoh_config: FaultConfigOpt = None) -> None:
     """Replace the run's fault plan from a tick on."""
-    reply = _fault_request(run_dir, "set", plan, tick, at)
+    reply = _fault_request(run_dir, "set", plan, tick, at, connect, zenoh_config)
     console.print(f"fault plan {plan} in force from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
     _unacknowledged_exit(reply)
 
 
 @fault_app.command("clear")
-def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None) -> None:
+def fault_clear(run_dir: RunDirArg, tick: TickOpt = None, at: AtOpt = None, connect: FaultConnectOpt = None,
+                zenoh_config: FaultConfigOpt = None) -> None:
     """No faults from a tick on."""
-    reply = _fault_request(run_dir, "clear", None, tick, at)
+    reply = _fault_request(run_dir, "clear", None, tick, at, connect, zenoh_config)
     console.print(f"no faults from tick {reply['applied_from_tick']}{_realtime_change(reply)}")
     _unacknowledged_exit(reply)
 
@@ -429,9 +437,9 @@ def _unacknowledged_exit(reply: dict) -> None:
 
 
 @fault_app.command("show")
-def fault_show(run_dir: RunDirArg) -> None:
+def fault_show(run_dir: RunDirArg, connect: FaultConnectOpt = None, zenoh_config: FaultConfigOpt = None) -> None:
     """Print the plans of the run (each with the tick it is in force from) and pending changes."""
-    reply = _fault_request(run_dir, "show")
+    reply = _fault_request(run_dir, "show", connect=connect, zenoh_config=zenoh_config)
     console.print(f"run at tick {reply['tick']}, fault seed {reply['seed']}")
     for plan in reply["plans"]:
         console.print(f"from tick {plan['from_tick']}: " + ("no faults" if not plan["toml"] else ""))

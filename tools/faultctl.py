@@ -2,7 +2,10 @@
 
 The run folder tells where the run is: ``connect.json`` (run id and the world's endpoint,
 written by the launcher) and ``scenario.toml`` (for the length of the world's tick: dt, or
-1/world_hz under the realtime clock). A request is repeated until the world answers it
+1/world_hz under the realtime clock). The folder of a world started by ``zflock world``
+(across hosts, under TLS) has no ``connect.json``: its ``run.json`` names the run, and the
+caller gives the endpoint (``connect``) and, behind the TLS + ACL preset, a Zenoh config
+file with a certificate that may publish fault requests (``zenoh_config_file``, the world's). A request is repeated until the world answers it
 (Zenoh routes form asynchronously). In lockstep the world applies a change at the boundary
 before the requested tick (see :mod:`world.live_faults`); in realtime when that tick's time
 has come, at once by default, and every agent on receipt (see :mod:`agent.rtfaults`).
@@ -20,7 +23,7 @@ from pathlib import Path
 import zenoh
 
 from agent.faults import load_fault_plan, plan_to_toml
-from agent.transport import ZenohTransport, zenoh_config
+from agent.transport import ZenohTransport, zenoh_config, zenoh_error_line
 from agent.wire import Codec, Keys, Kind, WireError
 from world.scenario import RealtimeRates
 
@@ -31,30 +34,48 @@ class FaultControlError(RuntimeError):
     """The run cannot be reached or refused the request; one line."""
 
 
-def run_endpoint(run_dir: Path) -> tuple[str, list[str], float]:
-    """(run id, connect endpoints, length of a world tick s) of a run folder."""
+def run_endpoint(run_dir: Path, connect: list[str] | None = None) -> tuple[str, list[str], float]:
+    """(run id, connect endpoints, length of a world tick s) of a run folder; ``connect``
+    replaces the folder's endpoints (required for a folder without ``connect.json``)."""
     try:
-        info = json.loads((run_dir / "connect.json").read_text())
+        if (run_dir / "connect.json").exists() or not connect:
+            info = json.loads((run_dir / "connect.json").read_text())
+        else:
+            info = {"run_id": json.loads((run_dir / "run.json").read_text())["run_id"]}
         scenario = tomllib.loads((run_dir / "scenario.toml").read_text())
         dt = float(scenario["dt"])
         if scenario.get("clock") == "realtime":
             dt = 1.0 / float(scenario.get("realtime", {}).get("world_hz", RealtimeRates.world_hz))
     except (OSError, ValueError, KeyError) as exc:
-        raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run ({exc})") from None
-    return info["run_id"], info["connect"], dt
+        raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run, nor of a world "
+                                f"with --connect given ({exc})") from None
+    return info["run_id"], connect or info["connect"], dt
 
 
 def request(run_dir: Path, action: str, plan_path: Path | None = None, *, tick: int | None = None,
-            at_s: float | None = None, timeout_s: float = 10.0) -> dict:
-    """Send one request and return the world's reply (a dict; ``error`` when refused)."""
-    run_id, connect, dt = run_endpoint(run_dir)
+            at_s: float | None = None, timeout_s: float = 10.0, connect: list[str] | None = None,
+            zenoh_config_file: str | None = None) -> dict:
+    """Send one request and return the world's reply (a dict; ``error`` when refused).
+
+    ``connect`` and ``zenoh_config_file`` as for any process of the run: a config file keeps
+    its own mode (a TLS client preset stays a client), without one the request goes from
+    a peer that links to the world only."""
+    run_id, connect, dt = run_endpoint(run_dir, connect)
     plan_toml = plan_to_toml(load_fault_plan(plan_path)) if plan_path is not None else ""
     from_tick = tick if tick is not None else (round(at_s / dt) if at_s is not None else -1)
     keys, codec = Keys(run_id), Codec(run_id, 1)
     request_id = secrets.token_hex(6)
     replies: queue.SimpleQueue = queue.SimpleQueue()
     payload = codec.fault_request(request_id, action, plan_toml, from_tick)
-    with zenoh.open(zenoh_config("peer", listen=[], connect=connect)) as session, ZenohTransport(session) as tr:
+    try:
+        conf = zenoh_config(None, connect=connect, config_file=zenoh_config_file) if zenoh_config_file \
+            else zenoh_config("peer", listen=[], connect=connect)
+        session = zenoh.open(conf)
+    except (OSError, zenoh.ZError) as exc:
+        where = f"{zenoh_config_file}: " if zenoh_config_file else ""
+        raise FaultControlError(f"{where}cannot open a Zenoh session to {', '.join(connect)}: "
+                                f"{zenoh_error_line(exc)}") from None
+    with session, ZenohTransport(session) as tr:
         tr.subscribe(keys.fault_replies(), lambda key, data: replies.put(data))
         send = tr.publisher(keys.fault_requests())
         deadline = time.monotonic() + timeout_s
