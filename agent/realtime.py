@@ -90,6 +90,8 @@ class RealtimeReport:
 
 
 WORLD_GONE_EXIT_S = 3.0  # the agent leaves when the world's token is gone and it is this long silent
+STOP_QUIET_S = 0.1  # after its REPORT, an agent leaves once the world has not repeated STOP for this long
+REPORT_LINGER_S = 2.0  # ... or after this long in all
 REJOIN_WAIT_S = 1.0  # a replacement waits at most this long for its neighbours' estimates
 
 
@@ -105,6 +107,7 @@ class _Mailbox:
         self.changed = threading.Condition()
         self.probed = False
         self.started = False
+        self.stops = 0  # STOPs heard: the world repeats STOP until it has this agent's REPORT
         self.heard: set[int] = set()
         self.estimates: dict[int, Estimate] = {}
         self.world_alive = False
@@ -158,6 +161,7 @@ class _Mailbox:
                 self.changed.notify_all()
             elif kind is Kind.STOP:
                 self.report.stop_reason = body
+                self.stops += 1
                 self.changed.notify_all()
 
     def on_estimate(self, j: int):
@@ -397,8 +401,23 @@ def run_realtime_agent(
         "liveness": [e.to_dict() for e in box.neighbours.events],
         "left_out_stale": {str(j): n for j, n in sorted(left_out_stale.items())},
     }
-    send_command(codec.report(me, report.totals))
+    _report_until_heard(box, lambda: send_command(codec.report(me, report.totals)))
     return report
+
+
+def _report_until_heard(box: _Mailbox, send_report: Callable[[], None]) -> None:
+    """Send the REPORT, and again at each STOP the world repeats: it repeats STOP to an
+    agent whose REPORT it has not got (a lossy link loses either). Returns once no STOP came
+    for ``STOP_QUIET_S`` (the world has it, or is gone), at most after ``REPORT_LINGER_S``."""
+    deadline = time.monotonic() + REPORT_LINGER_S
+    while True:
+        with box.changed:
+            heard = box.stops
+        send_report()  # without the lock: a blocking put must not hold up the callbacks
+        with box.changed:
+            quiet = min(STOP_QUIET_S, deadline - time.monotonic())
+            if quiet <= 0 or not box.changed.wait_for(lambda: box.stops > heard, quiet):
+                return
 
 
 def split_overruns(overruns: list[tuple[int, int]], last_tick: int | None) -> tuple[int, int]:

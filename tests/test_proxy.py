@@ -265,3 +265,38 @@ def test_proxy_command_line_reports_and_stops_on_ctrl_c():
     assert proc.returncode == 0, err
     last = [ln for ln in out.splitlines() if " up: " in ln][-1]
     assert "40 in" in last
+
+
+def test_realtime_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
+    """Realtime does not wait: what the proxy loses (30 % of the datagrams once the run
+    goes) is stale data. The world applies agent 5's commands older than the others'. STOP
+    and REPORT, which such a link loses too, are repeated until heard: agent 5 stops with
+    the others and its REPORT is in metrics.json."""
+    scenario = shortened(paper, 3.0).with_clock("realtime")
+    source = tmp_path / "scenario.toml"
+    source.write_text(scenario_to_toml(scenario))
+    world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
+    link = LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), proxy_plan(0.002, 0.001), seed=7)
+    with ProxyThread(link) as proxy:
+        front = proxy.start()
+        lossy = []
+
+        def on_status(status):
+            if not lossy:
+                lossy.append(status)
+                link.set_plan(proxy_plan(0.002, 0.001, 0.30))
+                proxy.reset_stats()
+
+        result = launch_run(scenario, str(source), tmp_path / "run", world_listen=(world_udp,),
+                            agent_connect={5: str(front)}, on_status=on_status)
+        stats = proxy.snapshot()
+    assert result.ok, result.failure
+    agents = result.metrics["realtime"]["agents"]
+    assert all(agents[str(i)]["report"] is not None for i in range(1, 6))
+    others = [agents[str(i)] for i in range(1, 5)]
+    assert agents["5"]["command_age_s"]["mean"] > max(a["command_age_s"]["mean"] for a in others) + 0.01
+    # it stopped with the run: not a STOP missed and a loop halted on until the world was gone
+    assert agents["5"]["report"]["steps"] <= 1.1 * max(a["report"]["steps"] for a in others) + 3
+    packets = stats["up"]["packets"] + stats["down"]["packets"]
+    dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
+    assert lossy and packets > 150 and abs(dropped / packets - 0.30) < 4.5 * math.sqrt(0.21 / packets)

@@ -28,6 +28,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -196,6 +197,23 @@ class _Inbox:
             self.changed.wait_for(lambda: not self.alive, timeout_s)
 
 
+def _collect_reports(box: _Inbox, agent_ids, send_stop: Callable[[int], None], retry_s: float,
+                     timeout_s: float) -> None:
+    """Wait for every agent's REPORT, up to ``timeout_s``, sending STOP again every
+    ``retry_s`` to each agent still present whose REPORT has not come: over a lossy link
+    (best effort, e.g. behind ``zflock proxy``) either can be lost, and an agent that missed
+    STOP would otherwise run on, halted, until it took the world for gone."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with box.changed:
+            box.changed.wait_for(lambda: len(box.reports) == len(agent_ids), max(0.0, min(retry_s, deadline - time.monotonic())))
+            missing = [i for i in agent_ids if i not in box.reports and i in box.alive]
+        if not missing or time.monotonic() >= deadline:
+            return
+        for i in missing:
+            send_stop(i)
+
+
 def run_realtime_world(
     scenario: Scenario,
     transport: Transport,
@@ -328,8 +346,8 @@ def run_realtime_world(
             write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
         raise WorldError(failure)
 
-    with box.changed:
-        box.changed.wait_for(lambda: len(box.reports) == n, report_timeout_s)
+    _collect_reports(box, agent_ids, lambda i: send_sense[i](codec.stop(tick, "end of run")), retry_s,
+                     report_timeout_s)
     fault_section = faults.ledger(run_links(n, scenario.edges), report_timeout_s) if faults.active else None
     faults.close()
     box.await_departures(departure_timeout_s)
