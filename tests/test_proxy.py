@@ -200,18 +200,15 @@ def test_tcp_bandwidth_serialises_the_stream_and_pushes_back_without_loss():
     assert buffer < stats["max_queued_bytes"] <= buffer + 65535
 
 
-def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
-    """Agent 5 is a Zenoh client whose every message (sensing, commands, its and its
-    neighbours' estimates) crosses a UDP proxy losing 10 % of the datagrams once the run
-    is under way. Lockstep waits, so lost messages are repeated by the waiting processes:
-    the run completes and still equals the reference bit for bit; the proxy's realised
-    loss matches its plan. (Zenoh does not repeat route declarations, so the loss starts
-    when the run reports its first tick, after readiness proved every route.)"""
-    scenario = shortened(paper, 1.5)
+def run_with_agent_5_behind_udp_proxy(scenario, tmp_path: Path, loss: float, seed: int, out: Path):
+    """``scenario`` with agent 5 a Zenoh client whose every message crosses a UDP proxy
+    (2 +- 1 ms of delay) that loses ``loss`` of the datagrams from the run's first STATUS on
+    (Zenoh does not repeat route declarations: readiness has proved every route by then).
+    Returns (the run's result, the proxy's statistics of the lossy part, realised loss share)."""
     source = tmp_path / "scenario.toml"
     source.write_text(scenario_to_toml(scenario))
     world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
-    link = LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), proxy_plan(0.002, 0.001), seed=5)
+    link = LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), proxy_plan(0.002, 0.001), seed=seed)
     with ProxyThread(link) as proxy:
         front = proxy.start()
         lossy = []
@@ -219,19 +216,31 @@ def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
         def on_status(status):
             if not lossy:
                 lossy.append(status["tick"])
-                link.set_plan(proxy_plan(0.002, 0.001, 0.10))
+                link.set_plan(proxy_plan(0.002, 0.001, loss))
                 proxy.reset_stats()
 
-        result = launch_run(scenario, str(source), tmp_path / "dist", world_listen=(world_udp,),
-                            agent_connect={5: str(front)}, on_status=on_status)
+        result = launch_run(scenario, str(source), out, world_listen=(world_udp,), agent_connect={5: str(front)},
+                            on_status=on_status)
         stats = proxy.snapshot()
+    assert lossy, "the run ended before it reported a tick"
+    packets = stats["up"]["packets"] + stats["down"]["packets"]
+    dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
+    assert packets > 150 and stats["up"]["dropped"] and stats["down"]["dropped"]
+    assert abs(dropped / packets - loss) < 4.5 * math.sqrt(loss * (1 - loss) / packets)
+    return result, stats
+
+
+def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
+    """Agent 5 is a Zenoh client whose every message (sensing, commands, its and its
+    neighbours' estimates) crosses a UDP proxy losing 10 % of the datagrams once the run
+    is under way. Lockstep waits, so lost messages are repeated by the waiting processes:
+    the run completes and still equals the reference bit for bit; the proxy's realised
+    loss matches its plan."""
+    scenario = shortened(paper, 1.5)
+    result, stats = run_with_agent_5_behind_udp_proxy(scenario, tmp_path, 0.10, 5, tmp_path / "dist")
     assert result.ok, result.failure
     run_reference(scenario, tmp_path / "ref")
     assert (tmp_path / "dist" / "series.npz").read_bytes() == (tmp_path / "ref" / "series.npz").read_bytes()
-    packets = stats["up"]["packets"] + stats["down"]["packets"]
-    dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
-    assert lossy and packets > 150 and stats["up"]["dropped"] and stats["down"]["dropped"]
-    assert abs(dropped / packets - 0.10) < 4.5 * math.sqrt(0.09 / packets)
     assert stats["up"]["mean_delay_s"] == pytest.approx(0.002, abs=0.001)
 
 
@@ -273,23 +282,7 @@ def test_realtime_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
     and REPORT, which such a link loses too, are repeated until heard: agent 5 stops with
     the others and its REPORT is in metrics.json."""
     scenario = shortened(paper, 3.0).with_clock("realtime")
-    source = tmp_path / "scenario.toml"
-    source.write_text(scenario_to_toml(scenario))
-    world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
-    link = LinkProxy(Endpoint("udp", LOOPBACK, 0), parse_endpoint(world_udp), proxy_plan(0.002, 0.001), seed=7)
-    with ProxyThread(link) as proxy:
-        front = proxy.start()
-        lossy = []
-
-        def on_status(status):
-            if not lossy:
-                lossy.append(status)
-                link.set_plan(proxy_plan(0.002, 0.001, 0.30))
-                proxy.reset_stats()
-
-        result = launch_run(scenario, str(source), tmp_path / "run", world_listen=(world_udp,),
-                            agent_connect={5: str(front)}, on_status=on_status)
-        stats = proxy.snapshot()
+    result, _ = run_with_agent_5_behind_udp_proxy(scenario, tmp_path, 0.30, 7, tmp_path / "run")
     assert result.ok, result.failure
     agents = result.metrics["realtime"]["agents"]
     assert all(agents[str(i)]["report"] is not None for i in range(1, 6))
@@ -297,6 +290,3 @@ def test_realtime_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
     assert agents["5"]["command_age_s"]["mean"] > max(a["command_age_s"]["mean"] for a in others) + 0.01
     # it stopped with the run: not a STOP missed and a loop halted on until the world was gone
     assert agents["5"]["report"]["steps"] <= 1.1 * max(a["report"]["steps"] for a in others) + 3
-    packets = stats["up"]["packets"] + stats["down"]["packets"]
-    dropped = sum(stats["up"]["dropped"].values()) + sum(stats["down"]["dropped"].values())
-    assert lossy and packets > 150 and abs(dropped / packets - 0.30) < 4.5 * math.sqrt(0.21 / packets)

@@ -130,15 +130,21 @@ def test_a_live_change_reaches_an_agent_with_the_run_seed_and_is_acknowledged():
     assert received == [t for t in range(200) if t not in dropped] and dropped
 
 
-def test_realtime_run_loses_the_planned_share_of_one_estimate_link(paper, tmp_path):
-    source, plan = tmp_path / "s.toml", tmp_path / "lossy.toml"
+def run_realtime_under(paper, tmp_path: Path, plan_text: str) -> tuple[subprocess.CompletedProcess, Path, dict]:
+    """``zflock run`` of 3 s of the paper's scenario in realtime under the plan ``plan_text``,
+    as a user types it; (the finished process, the run folder, its metrics.json)."""
+    source, plan = tmp_path / "s.toml", tmp_path / "plan.toml"
     source.write_text(scenario_to_toml(shortened(paper, 3.0)))
-    plan.write_text(LOSSY)
+    plan.write_text(plan_text)
     out = tmp_path / "run"
     proc = subprocess.run([ZFLOCK, "run", str(source), "--clock", "realtime", "--faults", str(plan), "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
-    m = json.loads((out / "metrics.json").read_text())
+    return proc, out, json.loads((out / "metrics.json").read_text())
+
+
+def test_realtime_run_loses_the_planned_share_of_one_estimate_link(paper, tmp_path):
+    _, _, m = run_realtime_under(paper, tmp_path, LOSSY)
     ledger = m["faults"]
     assert m["clock"] == "realtime" and ledger["clock"] == "realtime" and ledger["missing_ledgers"] == []
     assert len(ledger["links"]) == 2 * len(paper.edges) + 2 * paper.n  # every link of the run, counted
@@ -234,15 +240,8 @@ delay = { model = "constant", value = 0.4 }
 def test_max_age_leaves_a_late_neighbour_out_of_the_observer_sum_in_realtime(paper, tmp_path):
     """Agent 2 gets agent 1's estimates 0.4 s late, older than the plan's 0.15 s bound: it
     leaves them out of its observer sum at every step it computes, and only those."""
-    source, plan = tmp_path / "s.toml", tmp_path / "stale.toml"
-    source.write_text(scenario_to_toml(shortened(paper, 3.0)))
-    plan.write_text(STALE)
-    out = tmp_path / "run"
-    proc = subprocess.run([ZFLOCK, "run", str(source), "--clock", "realtime", "--faults", str(plan), "--out", str(out)],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr + log_tail(out / "logs")
+    proc, out, m = run_realtime_under(paper, tmp_path, STALE)
     assert "max_age" not in proc.stderr  # applied, so nothing to warn about
-    m = json.loads((out / "metrics.json").read_text())
     reports = {i: a["report"] for i, a in m["realtime"]["agents"].items()}
     computed = reports["2"]["steps"] - reports["2"]["halts"]
     assert computed > 30  # about 30 Hz for 3 s, less the start-up halts

@@ -18,6 +18,7 @@ from agent.wire import Codec, Kind, WireError
 from tests.deploy_procs import end_all, log_tail, read_line, spawn
 from tests.test_launcher import EXACT
 from tools.cli import app
+from tools.faultctl import request
 from tools.launcher import free_port
 from tools.reference import run_reference
 from tools.router import READY_LINE
@@ -196,6 +197,10 @@ def test_live_fault_control_under_tls_takes_the_worlds_certificate(secure_router
                                 "--zenoh-config", str(files[f"agent-{i}"])], logs, f"agent_{i}"))
         deadline = time.monotonic() + 60.0
         while not (out / "run.json").exists():  # written when the world starts
+            assert time.monotonic() < deadline and procs[0].poll() is None, log_tail(logs)
+            time.sleep(0.05)
+        while request(out, "show", connect=[endpoint], zenoh_config_file=str(files["world"]))["tick"] < 1:
+            # a change must come after tick 0: wait until the run ticks (its agents are ready)
             assert time.monotonic() < deadline and procs[0].poll() is None, log_tail(logs)
             time.sleep(0.05)
         runner = CliRunner()
