@@ -77,7 +77,7 @@ class PortClaim:
     fail to listen. The claim (an exclusive flock on ``path``, which every launch of this
     host opens) is taken before the ports are picked and released once they are bound (the
     run goes) or the run ends; the kernel drops it with the process that held it. Where the
-    file cannot be opened (another user's, read-only), runs start unserialised as before.
+    file cannot be opened (another user's, read-only) or locked, runs start unserialised.
     """
 
     def __init__(self, path: Path | None = None):
@@ -86,7 +86,10 @@ class PortClaim:
         except OSError:
             self._file = None
             return
-        fcntl.flock(self._file, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX)
+        except OSError:  # a file system without locks
+            self.release()
 
     @property
     def held(self) -> bool:
