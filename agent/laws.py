@@ -77,10 +77,13 @@ def formation_term_rate(
     return -k_a * (z @ rel_vel + 2.0 * (along @ p_ij))
 
 
-def create_observer_direction(kind: str, epsilon: float = 1e-2) -> Callable[[np.ndarray], np.ndarray]:
+def create_observer_direction(kind: str, epsilon: float = 1e-2) -> Callable[[float, float], tuple[float, float]]:
     """Return the discontinuous map sigma of the variable-structure observer.
 
-    The observer is x_hat' = -alpha * sigma(s), s the consensus-plus-pinning sum.
+    The observer is x_hat' = -alpha * sigma(s), s the consensus-plus-pinning sum. The map
+    takes the two components of s and returns those of sigma(s), as floats: the per-agent
+    step applies it to one estimated signal at a time, where a numpy call would cost more
+    than the arithmetic.
 
     Parameters
     ----------
@@ -93,20 +96,25 @@ def create_observer_direction(kind: str, epsilon: float = 1e-2) -> Callable[[np.
         Boundary-layer width in the units of s (m/s for velocity observers).
     """
     if kind == "sign":
-        return np.sign
+
+        def sign(sx: float, sy: float) -> tuple[float, float]:
+            return (1.0 if sx > 0.0 else -1.0 if sx < 0.0 else 0.0), (1.0 if sy > 0.0 else -1.0 if sy < 0.0 else 0.0)
+
+        return sign
     if kind == "unit":
 
-        def unit(s: np.ndarray) -> np.ndarray:
-            norm = math.hypot(s[0], s[1])
-            return s / norm if norm > 0.0 else np.zeros(2)
+        def unit(sx: float, sy: float) -> tuple[float, float]:
+            norm = math.hypot(sx, sy)
+            return (sx / norm, sy / norm) if norm > 0.0 else (0.0, 0.0)
 
         return unit
     if kind == "boundary":
         if not epsilon > 0.0:
             raise ValueError(f"boundary observer needs epsilon > 0, got {epsilon}")
 
-        def boundary(s: np.ndarray) -> np.ndarray:
-            return s / max(math.hypot(s[0], s[1]), epsilon)
+        def boundary(sx: float, sy: float) -> tuple[float, float]:
+            norm = max(math.hypot(sx, sy), epsilon)
+            return sx / norm, sy / norm
 
         return boundary
     raise ValueError(f"unknown observer kind {kind!r}; expected one of {OBSERVER_KINDS}")

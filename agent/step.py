@@ -181,25 +181,13 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
     k_a, k_t, c_gain = g.k_a, g.k_t, g.c
     d_sq = [d * d for d in cfg.distances]
     neg_alpha = [-a for a in g.alpha]
-    laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)  # rejects a bad kind or epsilon
-    observer, epsilon = cfg.observer, cfg.observer_epsilon
+    sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
     leader = cfg.is_target_leader
     observes = not (leader and cfg.leader_estimates == "measured")
     flocking = cfg.law == "flocking"
     paper_rate = cfg.theta_d_rate == "paper"
     v_max, w_max = cfg.v_max, cfg.w_max
     wrap, atan2, hypot, cos, sin = laws.wrap_angle, math.atan2, math.hypot, math.cos, math.sin
-
-    def direction(sx: float, sy: float) -> tuple[float, float]:
-        """sigma of :func:`agent.laws.create_observer_direction` for one signal."""
-        if observer == "sign":
-            return (sx > 0.0) - (sx < 0.0) + 0.0, (sy > 0.0) - (sy < 0.0) + 0.0
-        norm = hypot(sx, sy)
-        if observer == "boundary":
-            norm = max(norm, epsilon)
-        elif norm == 0.0:
-            return 0.0, 0.0
-        return sx / norm, sy / norm
 
     def step(
         state: AgentState,
@@ -247,7 +235,7 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
                 sy = count * oy - sum(rows[r][1] for rows in nbr_est)
                 if refs is not None:
                     sx, sy = sx + (ox - refs[r][0]), sy + (oy - refs[r][1])
-                dx, dy = direction(sx, sy)
+                dx, dy = sigma(sx, sy)
                 est_rate.append((neg_alpha[r] * dx, neg_alpha[r] * dy))
 
         if leader:

@@ -50,11 +50,12 @@ def test_formation_term_rate_is_the_time_derivative():
 def test_observer_directions():
     sign = laws.create_observer_direction("sign")
     unit = laws.create_observer_direction("unit")
-    np.testing.assert_allclose(sign(np.array([0.3, -2.0])), [1.0, -1.0])
-    np.testing.assert_allclose(unit(np.array([3.0, 4.0])), [0.6, 0.8])
-    np.testing.assert_allclose(unit(np.zeros(2)), [0.0, 0.0])
-    np.testing.assert_allclose(laws.create_observer_direction("boundary", 10.0)(np.array([3.0, 4.0])), [0.3, 0.4])
-    np.testing.assert_allclose(laws.create_observer_direction("boundary", 1.0)(np.array([3.0, 4.0])), [0.6, 0.8])
+    np.testing.assert_allclose(sign(0.3, -2.0), [1.0, -1.0])
+    assert sign(0.0, -0.0) == (0.0, 0.0)
+    np.testing.assert_allclose(unit(3.0, 4.0), [0.6, 0.8])
+    assert unit(0.0, 0.0) == (0.0, 0.0)
+    np.testing.assert_allclose(laws.create_observer_direction("boundary", 10.0)(3.0, 4.0), [0.3, 0.4])
+    np.testing.assert_allclose(laws.create_observer_direction("boundary", 1.0)(3.0, 4.0), [0.6, 0.8])
 
 
 def test_unit_and_boundary_are_rotation_equivariant_sign_is_not():
@@ -62,9 +63,9 @@ def test_unit_and_boundary_are_rotation_equivariant_sign_is_not():
     rot = laws.rotation(0.9)
     for kind in ("unit", "boundary"):
         f = laws.create_observer_direction(kind, 0.1)
-        np.testing.assert_allclose(f(rot @ x), rot @ f(x), atol=1e-15)
+        np.testing.assert_allclose(f(*rot @ x), rot @ f(*x), atol=1e-15)
     sign = laws.create_observer_direction("sign")
-    assert not np.allclose(sign(rot @ x), rot @ sign(x))
+    assert not np.allclose(sign(*rot @ x), rot @ sign(*x))
 
 
 def test_observer_kind_errors():

@@ -127,7 +127,8 @@ def composed_laws(cfg: AgentConfig, state: AgentState, s: Sensing, nbr_est, nbr_
     z = laws.squared_distance_errors(p_ij, np.asarray(cfg.distances)[present])
     sigma = laws.create_observer_direction(cfg.observer, cfg.observer_epsilon)
     est = state.estimates
-    rates = np.array([-a * sigma(laws.consensus_sum(est[k], nbr_est[observed][:, k], None if refs is None else refs[k]))
+    rates = np.array([-a * np.array(sigma(*laws.consensus_sum(est[k], nbr_est[observed][:, k],
+                                                                None if refs is None else refs[k])))
                       for k, a in enumerate(g.alpha)])
 
     def feedthrough(x):
