@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                                      transport) as rt_faults:
                         report = run_realtime_agent(
                             cfg, rt_faults.transport, body, watchdog_s=watchdog_s or 0.1, silence_s=silence_s or 0.25,
-                            max_age_s=rt_faults.max_age_s,
+                            max_age_ticks=rt_faults.max_age_ticks,
                         )
                         rt_faults.send_ledger()
                     summary = {"steps": report.steps, "realtime": report.totals}

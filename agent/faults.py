@@ -359,6 +359,13 @@ class FaultPlan:
     def empty(self) -> bool:
         return not (self.rules or self.partitions or self.freezes)
 
+    def max_age_ticks(self, dt: float) -> int | None:
+        """The age of the oldest usable neighbour estimate in ticks of ``dt`` s (a delay of
+        exactly D ticks, up to rounding, is D ticks old), or None when every one is held."""
+        if self.staleness != "max_age":
+            return None
+        return int(math.floor(self.max_age / dt + TICK_EPS))
+
     def with_seed(self, seed: int) -> "FaultPlan":
         return FaultPlan(self.seed if self.seed is not None else int(seed), self.staleness, self.max_age,
                          self.rules, self.partitions, self.freezes,
@@ -695,11 +702,8 @@ class Faults:
         return self.plan_at(tick).frozen(agent, tick * self.dt)
 
     def max_age_ticks(self, tick: int) -> int | None:
-        """The oldest usable neighbour estimate (ticks), or None when every one is held."""
-        plan = self.plan_at(tick)
-        if plan.staleness != "max_age":
-            return None
-        return int(math.floor(plan.max_age / self.dt + TICK_EPS))
+        """The oldest usable neighbour estimate at ``tick`` (ticks), or None when every one is held."""
+        return self.plan_at(tick).max_age_ticks(self.dt)
 
 
 class HoldLast:

@@ -39,7 +39,6 @@ import numpy as np
 
 from agent.body import Body
 from agent.config import AgentConfig
-from agent.faults import TICK_EPS
 from agent.liveness import PeerWatch
 from agent.process import AgentError
 from agent.step import create_agent_step, initial_state, outgoing_estimate, rejoined_state
@@ -223,7 +222,7 @@ def run_realtime_agent(
     silence_s: float = 0.25,
     retry_s: float = 0.02,
     ready_timeout_s: float = 60.0,
-    max_age_s: Callable[[], float | None] = lambda: None,
+    max_age_ticks: Callable[[float], int | None] = lambda dt: None,
 ) -> RealtimeReport:
     """Run one agent at its own rate 1/cfg.dt until the world says STOP.
 
@@ -237,13 +236,13 @@ def run_realtime_agent(
         The loop halts the body instead of stepping when its newest measurement is older, s.
     silence_s : float
         A neighbour not heard for longer is frozen: left out of the sums until heard again, s.
-    max_age_s : callable
-        The fault plan's age bound in force (``staleness = "max_age"``), s, or None
-        (hold-last), asked at every step: a neighbour whose newest estimate was computed
-        from a measurement more than this much older than the one the step uses is left
-        out of the observer sum (its velocity still enters the theta_d rate), as in
-        lockstep (:mod:`agent.inbox`). Counted per neighbour in the REPORT
-        (``left_out_stale``).
+    max_age_ticks : callable
+        ``max_age_ticks(world_dt)``: the fault plan's age bound in force (``staleness =
+        "max_age"``) in world ticks, or None (hold-last), asked at every step: a neighbour
+        whose newest estimate was computed from a measurement more ticks older than the one
+        the step uses is left out of the observer sum (its velocity still enters the
+        theta_d rate), as in lockstep (:mod:`agent.inbox`). Counted per neighbour in the
+        REPORT (``left_out_stale``).
 
     A neighbour whose token drops and that is silent for 1.2 control periods has crashed
     (see agent.liveness) and is left out the same way. A world that crashed halts the
@@ -350,10 +349,9 @@ def run_realtime_agent(
             # world ticks between the measurement each estimate was computed from and this one
             ages = [sensing.tick - (e.tick - 1) if e is not None else -1 for e in received]
             observed = present
-            max_age = max_age_s()
-            if max_age is not None and sensing.tick > 0:
-                world_dt = sensing.t / sensing.tick  # a measurement's time is its tick times the world's period
-                bound = max_age / world_dt + TICK_EPS  # ticks, as lockstep's Faults.max_age_ticks
+            # a measurement's time is its tick times the world's period
+            bound = max_age_ticks(sensing.t / sensing.tick) if sensing.tick > 0 else None
+            if bound is not None:
                 fresh = np.array([e is not None and age <= bound for e, age in zip(received, ages)], dtype=bool)
                 observed = present & fresh
                 left_out_stale.update(j for j, p, f in zip(neighbours, present, fresh) if p and not f)

@@ -336,11 +336,10 @@ class AgentFaults(RealtimeFaults):
         self._send = transport.publisher(keys.command(agent_id))
         transport.subscribe(keys.fault_changes(), self._on_change)
 
-    def max_age_s(self) -> float | None:
-        """The plan's bound on the age of a neighbour's estimate (``staleness = "max_age"``)
-        in force now, s; None: hold-last."""
-        plan = self.plan
-        return plan.max_age if plan.staleness == "max_age" else None
+    def max_age_ticks(self, dt: float) -> int | None:
+        """The bound of the plan in force now on a neighbour estimate's age, in ticks of
+        ``dt`` s (:meth:`agent.faults.FaultPlan.max_age_ticks`); None: hold-last."""
+        return self.plan.max_age_ticks(dt)
 
     def on_data(self, channel: str, payload: bytes) -> None:
         if channel == "sense" and self.clock.origin is None:
