@@ -335,8 +335,9 @@ def run_realtime_world(
         with box.changed:
             box.over = True
         faults.end()
+        stop = codec.stop(tick, reason)
         for i in agent_ids:
-            send_sense[i](codec.stop(tick, reason))
+            send_sense[i](stop)
         recorder.close()
 
     if failure is not None:
@@ -346,8 +347,7 @@ def run_realtime_world(
             write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
         raise WorldError(failure)
 
-    _collect_reports(box, agent_ids, lambda i: send_sense[i](codec.stop(tick, "end of run")), retry_s,
-                     report_timeout_s)
+    _collect_reports(box, agent_ids, lambda i: send_sense[i](stop), retry_s, report_timeout_s)
     fault_section = faults.ledger(run_links(n, scenario.edges), report_timeout_s) if faults.active else None
     faults.close()
     box.await_departures(departure_timeout_s)
