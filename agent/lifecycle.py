@@ -53,6 +53,15 @@ def _parent_of(pid: int) -> int | None:
         return None
 
 
+def signal_group(pid: int, sig: int) -> None:
+    """Send ``sig`` to the process group led by ``pid`` (a child started in a session of its
+    own), if it is still there."""
+    try:
+        os.killpg(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 def exit_text(rc: int) -> str:
     """How a process ended, from its :attr:`subprocess.Popen.returncode`."""
     if rc < 0:

@@ -35,7 +35,7 @@ import time
 import traceback
 from collections import deque
 
-from agent.lifecycle import die_with_parent, end_on_signals, exit_text, process_usage
+from agent.lifecycle import die_with_parent, end_on_signals, exit_text, process_usage, signal_group
 
 TERM_GRACE_S = 3.0
 SPAWN_TIMEOUT_S = 60.0  # the first answer waits for the zygote's imports, on a loaded host
@@ -226,13 +226,13 @@ class _Server:
         after TERM_GRACE_S; report each end."""
         for sig in (signal.SIGTERM, signal.SIGCONT):
             for pid in self.live:
-                _signal_group(pid, sig)
+                signal_group(pid, sig)
         deadline = time.monotonic() + TERM_GRACE_S
         while self.live and time.monotonic() < deadline:
             select.select([self.wake_r], [], [], max(0.0, deadline - time.monotonic()))
             self.reap()
         for pid in list(self.live):
-            _signal_group(pid, signal.SIGKILL)
+            signal_group(pid, signal.SIGKILL)
             _, status = os.waitpid(pid, 0)
             self.live.discard(pid)
             self.reply({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
@@ -245,13 +245,6 @@ def _return_free_memory() -> None:
     try:
         ctypes.CDLL(None).malloc_trim(0)
     except (OSError, AttributeError):
-        pass
-
-
-def _signal_group(pid: int, sig: int) -> None:
-    try:
-        os.killpg(pid, sig)
-    except ProcessLookupError:
         pass
 
 
@@ -359,7 +352,7 @@ class Zygote:
         self.popen.wait()
         with self._changed:
             for pid in self._forked - self._exits.keys():
-                _signal_group(pid, signal.SIGKILL)  # already ending by PDEATHSIG, unless stopped
+                signal_group(pid, signal.SIGKILL)  # already ending by PDEATHSIG, unless stopped
                 self._exits[pid] = -signal.SIGKILL
             self._ended = True
             self._changed.notify_all()
@@ -411,7 +404,7 @@ class Zygote:
         try:
             self.popen.wait(timeout=TERM_GRACE_S + 2.0)
         except subprocess.TimeoutExpired:
-            _signal_group(self.popen.pid, signal.SIGKILL)
+            signal_group(self.popen.pid, signal.SIGKILL)
             self.popen.wait()
         self._reader.join()
         self.popen.stdout.close()

@@ -246,7 +246,7 @@ def test_a_port_claim_waits_for_the_one_before_it(tmp_path):
         first.release()
     assert taken.wait(10.0)
     thread.join()
-    assert claim_is_free(path) and not first.held
+    assert claim_is_free(path)
 
 
 def test_a_run_picks_its_ports_under_the_claim_and_frees_it_once_it_goes(paper, tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ from typing import Callable
 import zenoh
 
 from agent.faults import plan_to_toml
-from agent.lifecycle import exit_text
+from agent.lifecycle import exit_text, signal_group
 from agent.realtime import WORLD_GONE_EXIT_S
 from agent.transport import ZenohTransport, zenoh_config
 from agent.wire import Codec, Keys, Kind, WireError
@@ -90,10 +90,6 @@ class PortClaim:
             fcntl.flock(self._file, fcntl.LOCK_EX)
         except OSError:  # a file system without locks
             self.release()
-
-    @property
-    def held(self) -> bool:
-        return self._file is not None and not self._file.closed
 
     def release(self) -> None:
         if self._file is not None:
@@ -332,7 +328,7 @@ def _supervise(children, world: Child, statuses, codec: Codec, on_status, server
                     # out of the run; a stopped one would block its peers' publishers once
                     # their socket buffers to it fill up (until the Zenoh lease ends)
                     if child.role in newly and child.popen.poll() is None:
-                        _signal_group(child.popen, signal.SIGKILL)
+                        signal_group(child.popen.pid, signal.SIGKILL)
                 if on_status is not None and "t" in body:
                     on_status(body | {"processes": process_health(children)})
         except (queue.Empty, WireError):
@@ -426,22 +422,15 @@ def _end_all(children: list[Child]) -> None:
     """SIGTERM every live child, then SIGKILL what is left after a grace period."""
     live = [c for c in children if c.popen.poll() is None]
     for c in live:
-        _signal_group(c.popen, signal.SIGTERM)
-        _signal_group(c.popen, signal.SIGCONT)  # a stopped child handles SIGTERM only once continued
+        signal_group(c.popen.pid, signal.SIGTERM)
+        signal_group(c.popen.pid, signal.SIGCONT)  # a stopped child handles SIGTERM only once continued
     deadline = time.monotonic() + TERM_GRACE_S
     for c in live:
         try:
             c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            _signal_group(c.popen, signal.SIGKILL)
+            signal_group(c.popen.pid, signal.SIGKILL)
             c.popen.wait()
-
-
-def _signal_group(popen: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(popen.pid, sig)
-    except ProcessLookupError:
-        pass
 
 
 def _finish(
