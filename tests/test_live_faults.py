@@ -53,3 +53,13 @@ def test_fault_commands_need_a_running_run(tmp_path):
     result = CliRunner().invoke(app, ["fault", "show", str(tmp_path)])
     assert result.exit_code == 1
     assert "not the folder of a run started by zflock run" in result.output
+
+
+def test_a_world_folder_without_connect_json_needs_the_endpoint(tmp_path):
+    """The folder of a `zflock world` names its run (run.json) but not where it is."""
+    (tmp_path / "run.json").write_text('{"run_id": "r1"}')
+    (tmp_path / "scenario.toml").write_text("dt = 0.01\n")
+    result = CliRunner().invoke(app, ["fault", "show", str(tmp_path)])
+    assert result.exit_code == 1
+    assert "no connect.json (a world started by zflock world): give its endpoint with --connect" in " ".join(
+        result.output.split())

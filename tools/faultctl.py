@@ -38,18 +38,21 @@ def run_endpoint(run_dir: Path, connect: list[str] | None = None) -> tuple[str, 
     """(run id, connect endpoints, length of a world tick s) of a run folder; ``connect``
     replaces the folder's endpoints (required for a folder without ``connect.json``)."""
     try:
-        if (run_dir / "connect.json").exists() or not connect:
+        if (run_dir / "connect.json").exists():  # written by zflock run
             info = json.loads((run_dir / "connect.json").read_text())
-        else:
-            info = {"run_id": json.loads((run_dir / "run.json").read_text())["run_id"]}
+        else:  # the folder of a zflock world: the world's run.json names the run
+            info = {"run_id": json.loads((run_dir / "run.json").read_text())["run_id"], "connect": []}
         scenario = tomllib.loads((run_dir / "scenario.toml").read_text())
         dt = float(scenario["dt"])
         if scenario.get("clock") == "realtime":
             dt = 1.0 / float(scenario.get("realtime", {}).get("world_hz", RealtimeRates.world_hz))
     except (OSError, ValueError, KeyError) as exc:
-        raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run, nor of a world "
-                                f"with --connect given ({exc})") from None
-    return info["run_id"], connect or info["connect"], dt
+        raise FaultControlError(f"{run_dir}: not the folder of a run started by zflock run or zflock world ({exc})") from None
+    endpoints = connect or info["connect"]
+    if not endpoints:
+        raise FaultControlError(f"{run_dir}: no connect.json (a world started by zflock world): give its endpoint "
+                                "with --connect")
+    return info["run_id"], endpoints, dt
 
 
 def request(run_dir: Path, action: str, plan_path: Path | None = None, *, tick: int | None = None,
