@@ -204,7 +204,8 @@ def run_with_agent_5_behind_udp_proxy(scenario, tmp_path: Path, loss: float, see
     """``scenario`` with agent 5 a Zenoh client whose every message crosses a UDP proxy
     (2 +- 1 ms of delay) that loses ``loss`` of the datagrams from the run's first STATUS on
     (Zenoh does not repeat route declarations: readiness has proved every route by then).
-    Returns (the run's result, the proxy's statistics of the lossy part, realised loss share)."""
+    Checks that the proxy lost its share; returns (the run's result, the proxy's statistics
+    of the lossy part)."""
     source = tmp_path / "scenario.toml"
     source.write_text(scenario_to_toml(scenario))
     world_udp = f"udp/{LOOPBACK}:{free_udp_port()}"
