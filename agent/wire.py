@@ -359,16 +359,17 @@ class Codec:
             m, rest = divmod(relative.size, 3)
             if rest:
                 raise WireError("wrong vector length")
+            # positional: a frozen dataclass is built much faster so (a SENSE per agent and tick)
             return Sensing(
-                tick=tick,
-                t=_finite(t),
-                rel_positions=relative[: 2 * m].reshape(m, 2),
-                rel_headings=relative[2 * m:],
-                compass=None if compass is None else _finite(compass),
-                references=None if refs is None else _float_block(refs, 2 * self.k).reshape(self.k, 2),
-                reference_rate=None if ref_rate is None else _float_block(ref_rate, 2),
-                proximity=None if proximity is None else _rows(proximity, 3),
-                walls=None if walls is None else _rows(walls, 3),
+                tick,
+                _finite(t),
+                relative[: 2 * m].reshape(m, 2),
+                relative[2 * m:],
+                None if compass is None else _finite(compass),
+                None if refs is None else _float_block(refs, 2 * self.k).reshape(self.k, 2),
+                None if ref_rate is None else _float_block(ref_rate, 2),
+                None if proximity is None else _rows(proximity, 3),
+                None if walls is None else _rows(walls, 3),
             )
         if kind is Kind.ESTIMATE:
             (values,) = body
@@ -475,13 +476,9 @@ def _float_block(raw: object, size: int | None) -> np.ndarray:
     if len(raw) % 8 or (size is not None and len(raw) != 8 * size):
         raise WireError("wrong vector length")
     values = np.frombuffer(raw, _F8)
-    # one exact sum is nan or inf if any element is (it also rejects sums past 1e308: no
-    # physical quantity of a run is that large)
-    try:
-        finite = math.isfinite(math.fsum(values.tolist()))
-    except (OverflowError, ValueError):  # an overflowing sum, or inf - inf
-        finite = False
-    if not finite:
+    # one sum is nan or inf if any element is (it also rejects values whose partial sums
+    # pass 1e308: no physical quantity of a run is that large)
+    if not math.isfinite(sum(values.tolist())):
         raise WireError("non-finite value")
     return values
 
