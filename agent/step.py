@@ -232,10 +232,14 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
             # the consensus sum and the observer direction of every estimated signal; a sum
             # of differences is exactly zero when the estimates agree (count * own - sum is
             # off by a few ulps, which sigma would turn into a full step)
+            # (loops, not sum() of generators: the same additions in the same order, cheaper)
             est_rate = []
             for r, (ox, oy) in enumerate(own):
-                sx = sum((ox - rows[r][0] for rows in nbr_est), 0.0)
-                sy = sum((oy - rows[r][1] for rows in nbr_est), 0.0)
+                sx = sy = 0.0
+                for rows in nbr_est:
+                    nx, ny = rows[r]
+                    sx += ox - nx
+                    sy += oy - ny
                 if refs is not None:
                     sx, sy = sx + (ox - refs[r][0]), sy + (oy - refs[r][1])
                 dx, dy = sigma(sx, sy)
@@ -246,8 +250,11 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
             ux, uy = k_t * etx + vtx, k_t * ety + vty
         else:
             fx, fy = own[0] if flocking else (own[0][0] + k_t * own[1][0], own[0][1] + k_t * own[1][1])
-            ux = -k_a * sum(e * px for e, (px, _) in zip(z, p_ij)) + fx
-            uy = -k_a * sum(e * py for e, (_, py) in zip(z, p_ij)) + fy
+            sx = sy = 0.0
+            for e, (px, py) in zip(z, p_ij):
+                sx += e * px
+                sy += e * py
+            ux, uy = -k_a * sx + fx, -k_a * sy + fy
 
         theta_tilde = 0.0 if ux == 0.0 and uy == 0.0 else wrap(heading - atan2(uy, ux))
         v = hypot(ux, uy) * cos(theta_tilde)
