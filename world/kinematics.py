@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+_EPS = float(np.finfo(float).eps)  # what np.sinc puts in place of 0
 
 def clamp_inputs(inputs: np.ndarray, v_max: float | None, w_max: float | None) -> np.ndarray:
     """Actuator limits |v| <= v_max (m/s), |w| <= w_max (rad/s); None means no limit.
@@ -44,7 +45,11 @@ def unicycle_step(poses: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarra
     theta = poses[:, 2]
     v, w = inputs[:, 0], inputs[:, 1]
     half_turn = 0.5 * w * dt
-    chord = v * dt * np.sinc(half_turn / np.pi)
+    # np.sinc(half_turn / pi) written out as numpy computes it (the same operations, so the
+    # same bits), without its per-call dtype and finfo look-ups
+    x = np.pi * (half_turn / np.pi)
+    x = np.where(x, x, _EPS)
+    chord = v * dt * (np.sin(x) / x)
     mid = theta + half_turn
     out = np.empty_like(poses)
     out[:, 0] = poses[:, 0] + chord * np.cos(mid)
