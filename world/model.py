@@ -39,7 +39,7 @@ class WorldModel:
         ends = np.cumsum([len(nb) for nb in self.neighbours]).tolist()
         self._arcs = [slice(a, b) for a, b in zip([0] + ends[:-1], ends)]  # agent i's arcs
         self.pinned = np.array([i + 1 in scenario.pinned for i in range(scenario.n)])
-        self._pinned = self.pinned.tolist()
+        self._pinned_ids = np.flatnonzero(self.pinned).tolist()
         self.target = None if scenario.target is None else scenario.target.start(self.poses, scenario.dt)
 
     def time(self, tick: int) -> float:
@@ -115,19 +115,12 @@ class WorldModel:
         rel_body[:, 1] = -s * x + c * y
         rel_heading = wrap_angles(theta[dst] - theta[src])
         compass = self.scenario.compass
-        out = []
-        for i, (heading, arcs, pinned) in enumerate(zip(theta.tolist(), self._arcs, self._pinned)):
-            out.append(
-                Sensing(
-                    tick=tick,
-                    t=t,
-                    rel_positions=rel_body[arcs],
-                    rel_headings=rel_heading[arcs],
-                    compass=heading if compass else None,
-                    references=to_body(refs, theta[i]) if pinned else None,
-                    reference_rate=to_body(rate, theta[i]) if pinned and rate is not None else None,
-                )
-            )
+        headings = theta.tolist() if compass else [None] * len(self._arcs)
+        # positional: a frozen dataclass is built much faster so (one per agent and tick)
+        out = [Sensing(tick, t, rel_body[arcs], rel_heading[arcs], heading) for arcs, heading in zip(self._arcs, headings)]
+        for i in self._pinned_ids:
+            out[i] = dataclasses.replace(out[i], references=to_body(refs, theta[i]),
+                                         reference_rate=None if rate is None else to_body(rate, theta[i]))
         return out
 
     def inputs_of(self, commands: list[Command]) -> np.ndarray:
