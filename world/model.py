@@ -125,7 +125,8 @@ class WorldModel:
 
     def inputs_of(self, commands: list[Command]) -> np.ndarray:
         """(N, 2) [v, w] of commands ordered by agent, after the actuator limits."""
-        raw = np.array([[c.v, c.w] for c in commands])
+        # a flat list converts faster than a list of pairs
+        raw = np.array([x for c in commands for x in (c.v, c.w)]).reshape(-1, 2)
         return clamp_inputs(raw, self.scenario.v_max, self.scenario.w_max)
 
     def advance(self, inputs: np.ndarray) -> None:
@@ -136,7 +137,8 @@ class WorldModel:
 
     def estimates_in_world(self, commands: list[Command]) -> np.ndarray:
         """Agents' observer states (N, K, 2) of this tick, turned into the world frame."""
-        return self.estimates_to_world(np.stack([c.estimates for c in commands]))
+        # np.array of equal-shaped arrays stacks them as np.stack does, at half the cost
+        return self.estimates_to_world(np.array([c.estimates for c in commands], dtype=float))
 
     def estimates_to_world(self, est: np.ndarray) -> np.ndarray:
         """Observer states (N, K, 2) in the agents' working frames -> world frame."""
