@@ -29,3 +29,18 @@ def test_wrap_and_clamp():
     np.testing.assert_allclose(wrap_angles(np.array([math.pi, -math.pi, 3 * math.pi / 2])), [math.pi, math.pi, -math.pi / 2])
     np.testing.assert_allclose(clamp_inputs(np.array([[2.0, -9.0], [-0.1, 0.1]]), 1.0, 6.0), [[1.0, -6.0], [-0.1, 0.1]])
     np.testing.assert_allclose(clamp_inputs(np.array([[2.0, -9.0]]), None, None), [[2.0, -9.0]])
+
+
+def test_the_chord_is_v_dt_sinc_at_the_mid_heading_as_numpy_computes_it():
+    # the step writes np.sinc out: the same numbers to the last bit, at w = 0 too
+    rng = np.random.default_rng(7)
+    poses = rng.uniform(-3.0, 3.0, size=(64, 3))
+    inputs = rng.normal(size=(64, 2))
+    inputs[::4, 1] = 0.0
+    inputs[1::8, 1] = -0.0
+    dt = 0.01
+    half = 0.5 * inputs[:, 1] * dt
+    chord = inputs[:, 0] * dt * np.sinc(half / np.pi)
+    out = unicycle_step(poses, inputs, dt)
+    assert out[:, 0].tobytes() == (poses[:, 0] + chord * np.cos(poses[:, 2] + half)).tobytes()
+    assert out[:, 1].tobytes() == (poses[:, 1] + chord * np.sin(poses[:, 2] + half)).tobytes()
