@@ -466,6 +466,7 @@ def run_bench(
                     "ceiling_over_bare_per_repeat": over_bare["ceiling"],
                     "control_step_cpu_us": cpu["agent_step"],
                     "world_tick_cpu_us": cpu["world_tick"],
+                    "world_parts_cpu_us": cpu["world_parts"],
                     "codec_cpu_us": cpu["codec"],
                     "message_bytes": {"real": cpu["message_bytes"], "ceiling": runs[n]["ceiling"][0]["message_bytes"]},
                     "startup_to_ready_s": real["launch_to_ready_s"],

@@ -39,7 +39,9 @@ def _dist_us(samples_ns: list[int]) -> dict:
 
 def control_step_cpu(scenario) -> dict:
     """Thread-CPU time of every ``agent_step`` call of an in-process run of ``scenario``,
-    of the world's own work per tick, and of packing and decoding every real message."""
+    of the world's own work per tick (and of each of its parts: sensing every agent,
+    the inputs, the record without a raw log, the integration), and of packing and decoding
+    every real message."""
     from zflock.agent.step import create_agent_step, initial_state, outgoing_estimate
     from zflock.agent.wire import Codec
     from zflock.world.model import WorldModel
@@ -55,6 +57,7 @@ def control_step_cpu(scenario) -> dict:
     codec = Codec(run_id, configs[0].n_estimates)
     step_ns: list[int] = []
     world_ns: list[int] = []
+    parts: dict[str, list[int]] = {"sense_all": [], "inputs_of": [], "record": [], "advance": []}
     encode: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
     decode: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
     size: dict[str, list[int]] = {"sense": [], "estimate": [], "command": []}
@@ -74,6 +77,7 @@ def control_step_cpu(scenario) -> dict:
         t0 = clock()
         sensings = world.sense_all(tick)
         world_t = clock() - t0
+        parts["sense_all"].append(world_t)
         if states is None:
             states = [initial_state(c, s) for c, s in zip(configs, sensings)]
             messages = [outgoing_estimate(c, st, 0) for c, st in zip(configs, states)]
@@ -95,13 +99,19 @@ def control_step_cpu(scenario) -> dict:
         commands = [r.command for r in results]
         t0 = clock()
         inputs = world.inputs_of(commands)
+        t1 = clock()
         recorder.record(tick, commands, inputs)
+        t2 = clock()
         world.advance(inputs)
-        world_ns.append(world_t + clock() - t0)
+        t3 = clock()
+        world_ns.append(world_t + t3 - t0)
+        for name, ns in (("inputs_of", t1 - t0), ("record", t2 - t1), ("advance", t3 - t2)):
+            parts[name].append(ns)
     recorder.close()
     return {
         "agent_step": _dist_us(step_ns),
         "world_tick": _dist_us(world_ns),
+        "world_parts": {name: _dist_us(ns) for name, ns in parts.items()},
         "codec": {
             kind: {"encode": _dist_us(encode[kind]), "decode": _dist_us(decode[kind])} for kind in encode
         },
