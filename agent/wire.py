@@ -12,6 +12,7 @@ ints. Sender 0 is the world; agents are 1..N. Decoding validates everything and 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -194,6 +195,7 @@ def _floats(values: np.ndarray) -> list[float]:
 
 
 _F8 = np.dtype("<f8")
+_HEAD = struct.Struct("<3d")  # three little-endian doubles: the bytes of _block((a, b, c))
 
 
 def _block(values) -> bytes:
@@ -293,7 +295,7 @@ class Codec:
 
     def command(self, c: Command) -> bytes:
         """Body ``[block(v, w, theta_tilde, u, estimates), block(nominal) or nil]``."""
-        head = _block((c.v, c.w, c.theta_tilde))
+        head = _HEAD.pack(c.v, c.w, c.theta_tilde)  # the float block of three scalars, without an array
         nominal = None if c.nominal is None else _block(c.nominal)
         return self._pack(Kind.COMMAND, c.sender, c.tick, [head + _block(c.u) + _block(c.estimates), nominal])
 

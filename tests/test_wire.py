@@ -155,3 +155,10 @@ def test_version_2_messages_and_ragged_proximity_are_dropped(codec):
     ragged[5][5] = ragged[5][5][:-8]
     with pytest.raises(WireError, match="wrong vector length"):
         codec.decode(msgpack.packb(ragged))
+
+
+def test_a_command_is_packed_as_float_blocks_of_little_endian_doubles(codec):
+    c = Command(2, 5, 0.1, -0.3, 1 / 3, np.array([1.0, 2.0]), np.array([[3.0, 4.0]]), np.array([0.2, -0.4]))
+    body = msgpack.unpackb(codec.command(c))[5]
+    assert body[0] == np.array([0.1, -0.3, 1 / 3, 1.0, 2.0, 3.0, 4.0], dtype="<f8").tobytes()
+    assert body[1] == np.array([0.2, -0.4], dtype="<f8").tobytes()
