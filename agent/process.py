@@ -87,21 +87,23 @@ def run_agent(
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     report = AgentReport(cfg.agent_id)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
     me = cfg.agent_id
     neighbours = cfg.neighbours
+    send_estimate = transport.publisher(keys.estimate(me))
+    send_beat = transport.publisher(keys.agent_beat(me))
+    beat = codec.heartbeat(me)
+    heartbeat = Heartbeat(lambda: send_beat(beat))
+    # the hot inputs wait in channels for this thread; the rare ones come by callback and
+    # wake it (heartbeat.alarm also keeps its deadlines)
+    channels = {SENSE: transport.channel(keys.sense(me))} | {j: transport.channel(keys.estimate(j)) for j in neighbours}
+    rare: queue.SimpleQueue = queue.SimpleQueue()
 
-    def deliver(source):
-        def on_payload(key: str, payload: bytes) -> None:
-            inbox.put((source, key, payload))
+    def rare_input(source, key, payload) -> None:
+        rare.put((source, key, payload))
+        heartbeat.alarm.interrupt()
 
-        return on_payload
-
-    transport.subscribe(keys.sense(me), deliver(SENSE))
-    transport.subscribe(keys.fault_changes(), deliver(CHANGE))
-    for j in neighbours:
-        transport.subscribe(keys.estimate(j), deliver(j))
-    transport.watch_tokens(keys.alive_world(), lambda key, alive: inbox.put((WORLD_TOKEN, key, alive)))
+    transport.subscribe(keys.fault_changes(), lambda key, payload: rare_input(CHANGE, key, payload))
+    transport.watch_tokens(keys.alive_world(), lambda key, alive: rare_input(WORLD_TOKEN, key, alive))
     liveness = PeerWatch([WORLD_ID], crash_after_s=GONE_AFTER_S, frozen_after_s=world_frozen_s)
 
     world_beat = codec.heartbeat(WORLD_ID)  # constant: compared, not decoded
@@ -111,19 +113,41 @@ def run_agent(
             liveness.heard(WORLD_ID, time.monotonic())
 
     transport.subscribe(keys.world_beat(), on_world_beat)
-    send_estimate = transport.publisher(keys.estimate(me))
-    send_beat = transport.publisher(keys.agent_beat(me))
-    beat = codec.heartbeat(me)
-    heartbeat = Heartbeat(lambda: send_beat(beat))
     # the world is the only one that judges this agent, and it hears every command
     send_command = heartbeat.counting(transport.publisher(keys.command(me)))
+    inputs = _Inputs(channels, rare, heartbeat.alarm)
     with heartbeat:
         transport.declare_token(keys.alive_agent(me))
-        return _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, send_command, faults,
+        return _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, send_command, faults,
                          retry_s, ready_timeout_s, silence_timeout_s, repeat_s)
 
 
-def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, send_command, faults,
+class _Inputs:
+    """What the agent receives: the channels of its hot inputs (``source`` -> channel) and
+    the queue its rare ones arrive in by callback."""
+
+    def __init__(self, channels: dict, rare: queue.SimpleQueue, alarm):
+        self.channels, self.rare, self.alarm = channels, rare, alarm
+        self._polled = list(channels.items())
+        self._rare_waiting = lambda: not rare.empty()
+
+    def next(self, timeout: float, focus):
+        """``(source, key, payload)``: a rare input first, then any queued sample, else the
+        first to arrive on the channel of ``focus`` (the input the loop waits for) within
+        ``timeout`` s; None when nothing came (or the wait was cut short: look again)."""
+        if not self.rare.empty():
+            return self.rare.get()
+        for source, channel in self._polled:
+            item = channel.try_recv()
+            if item is not None:
+                return source, *item
+        item = self.alarm.receive(self.channels[focus], timeout, self._rare_waiting)
+        if item is not None:
+            return focus, *item
+        return self.rare.get() if not self.rare.empty() else None
+
+
+def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, send_command, faults,
               retry_s, ready_timeout_s, silence_timeout_s, repeat_s) -> AgentReport:
     """Readiness and the lockstep loop of :func:`run_agent`, its heartbeat running."""
     me = cfg.agent_id
@@ -149,16 +173,17 @@ def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, sen
                 "commanded (v, w) = (0, 0) and ended"
             )
 
-    def receive(timeout: float):
-        """One decoded message (source, kind, tick, body); None when it was consumed here
-        (an estimate, a token change) or rejected. Raises _Silence on timeout."""
+    def receive(timeout: float, focus=SENSE):
+        """One decoded message (source, kind, tick, body), waiting on ``focus``'s channel; None
+        when it was consumed here (an estimate, a token change) or rejected. Raises _Silence
+        when nothing came within the timeout (or the wait was cut short)."""
         nonlocal world_seen
         check_world()
-        try:
-            source, key, payload = inbox.get(timeout=liveness.wait_limit(timeout, time.monotonic()))
-        except queue.Empty:
+        got = inputs.next(liveness.wait_limit(timeout, time.monotonic()), focus)
+        if got is None:
             check_world()
-            raise _Silence from None
+            raise _Silence
+        source, key, payload = got
         if source == WORLD_TOKEN:
             if payload:
                 world_seen = True
@@ -213,8 +238,8 @@ def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, sen
     # the next repeat of ``last_sent``: it starts again with each tick's messages
     repeat = Backoff(repeat_s)
 
-    def receive_repeating(deadline: float):
-        """receive(), sending ``last_sent`` again when its repeat is due; raises _Silence at
+    def receive_repeating(deadline: float, focus=SENSE):
+        """receive(focus), sending ``last_sent`` again when its repeat is due; raises _Silence at
         ``deadline`` (monotonic s). The schedule is by the clock, not by silence: others'
         repeats must not keep an agent from repeating what they may be waiting for."""
         while True:
@@ -224,7 +249,7 @@ def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, sen
                     send(payload)
                 repeat.sent(now)
             try:
-                return receive(repeat.wait(now, deadline))
+                return receive(repeat.wait(now, deadline), focus)
             except _Silence:
                 if time.monotonic() >= deadline:
                     raise
@@ -296,12 +321,11 @@ def _lockstep(cfg, codec, report, inbox, liveness, heartbeat, send_estimate, sen
             use = without_lost(use, neighbours, absent, tick)
         needed = {j: seq for j, seq in zip(neighbours, use.estimates) if seq is not None}
         deadline = time.monotonic() + silence_timeout_s
-        while not all(seq in estimates[j] for j, seq in needed.items()):
+        while missing := [j for j, seq in needed.items() if seq not in estimates[j]]:
             try:
-                receive_repeating(deadline)
+                receive_repeating(deadline, missing[0])
             except _Silence:
-                waiting = [j for j, seq in needed.items() if seq not in estimates[j]]
-                raise AgentError(f"agent {me}: no estimate for tick {tick} from neighbours {waiting}") from None
+                raise AgentError(f"agent {me}: no estimate for tick {tick} from neighbours {missing}") from None
             if report.stop_reason:
                 return report
         if use.frozen:

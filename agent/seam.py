@@ -1,7 +1,10 @@
 """The publish/subscribe seam between the processes and the network, and its in-memory twin.
 
 Control code sees only :class:`Transport`: ``publisher(key)`` returns a function that sends
-bytes, ``subscribe(key, callback)`` delivers bytes, and liveliness tokens announce presence.
+bytes, ``subscribe(key, callback)`` delivers bytes on a transport thread, ``channel(key)``
+queues them for the loop's own thread (:class:`Channel`: no Python runs per sample until the
+loop takes it, which is what the lockstep hot paths use), and liveliness tokens announce
+presence.
 :class:`zflock.agent.transport.ZenohTransport` is the real one; :class:`MemoryTransport` is
 its in-memory twin for unit tests (synchronous delivery on a shared :class:`MemoryBus`). This
 module imports no zenoh, so the twin and everything written against the seam load without
@@ -10,6 +13,7 @@ it. Fault injection wraps this seam, so the control code never knows about it.
 
 from __future__ import annotations
 
+import queue
 import threading
 from abc import ABC, abstractmethod
 from typing import Callable
@@ -28,6 +32,10 @@ class Transport(ABC):
         """Deliver every payload on ``key`` as ``callback(key, payload)`` (on any thread)."""
 
     @abstractmethod
+    def channel(self, key: str) -> "Channel":
+        """Queue every payload on ``key`` (a key expression) for :meth:`Channel.recv`."""
+
+    @abstractmethod
     def declare_token(self, key: str) -> None:
         """Announce this process's presence under ``key`` until close."""
 
@@ -43,6 +51,31 @@ class Transport(ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class Channel(ABC):
+    """The samples of one key expression in arrival order, taken on the caller's thread.
+
+    A loop that must also keep deadlines blocks in :meth:`recv` and has another thread call
+    :meth:`wake` when the deadline passes (see :class:`zflock.agent.heartbeat.Alarm`)."""
+
+    @abstractmethod
+    def recv(self) -> tuple[str, bytes] | None:
+        """The next ``(key, payload)``, blocking until there is one; None when woken."""
+
+    @abstractmethod
+    def try_recv(self) -> tuple[str, bytes] | None:
+        """The next ``(key, payload)`` if one is queued, else None (wakes are skipped)."""
+
+    @abstractmethod
+    def wake(self) -> None:
+        """Make a :meth:`recv` blocked now (or the next one) return None; any thread may call it."""
+
+
+def wake_key(key: str) -> str:
+    """A key that ``key`` (a key expression) matches, for a channel's wake: its wildcard
+    chunks spelled ``wake``."""
+    return "/".join("wake" if chunk in ("*", "**") else chunk for chunk in key.split("/"))
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -98,6 +131,33 @@ class MemoryBus:
             callback(t, True)
 
 
+class MemoryChannel(Channel):
+    """:class:`Channel` of the in-memory twin: a queue the bus fills synchronously."""
+
+    _WAKE = None
+
+    def __init__(self):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._queue.put((key, payload))
+
+    def recv(self) -> tuple[str, bytes] | None:
+        return self._queue.get()
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return None
+            if item is not self._WAKE:
+                return item
+
+    def wake(self) -> None:
+        self._queue.put(self._WAKE)
+
+
 class MemoryTransport(Transport):
     """The in-memory twin of :class:`ZenohTransport`, one per simulated process."""
 
@@ -112,6 +172,11 @@ class MemoryTransport(Transport):
     def subscribe(self, key: str, callback: Callback) -> None:
         self._subs.append(callback)
         self.bus.add_subscription(key, callback)
+
+    def channel(self, key: str) -> MemoryChannel:
+        channel = MemoryChannel()
+        self.subscribe(key, channel.put)
+        return channel
 
     def declare_token(self, key: str) -> None:
         self._tokens.append(key)

@@ -13,9 +13,10 @@ from typing import Callable
 
 import zenoh
 
-from zflock.agent.seam import Callback, LivelinessCallback, Transport
+from zflock.agent.seam import Callback, Channel, LivelinessCallback, Transport, wake_key
 
 CLIENT_CONNECT_S = 30
+CHANNEL_CAPACITY = 4096  # samples a channel holds before Zenoh's receiving thread waits for the loop
 UDP_HANDSHAKE_MS = 1000
 
 
@@ -115,6 +116,11 @@ class ZenohTransport(Transport):
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
+    def channel(self, key: str) -> "ZenohChannel":
+        channel = ZenohChannel(self.session, key)
+        self._entities.append(channel.subscriber)
+        return channel
+
     def declare_token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
 
@@ -128,3 +134,29 @@ class ZenohTransport(Transport):
         for entity in reversed(self._entities):
             entity.undeclare()
         self._entities.clear()
+
+
+class ZenohChannel(Channel):
+    """A subscriber with a FifoChannel handler: Zenoh queues samples without taking the GIL.
+    A wake is an empty put to a key the channel's expression matches, allowed only to this
+    session's own subscribers (it never leaves the process); no message of the wire is empty."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        self._session = session
+        self._wake_key = wake_key(key)
+
+    def recv(self) -> tuple[str, bytes] | None:
+        sample = self.subscriber.recv()
+        payload = sample.payload.to_bytes()
+        return (str(sample.key_expr), payload) if payload else None
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        while (sample := self.subscriber.try_recv()) is not None:
+            payload = sample.payload.to_bytes()
+            if payload:
+                return str(sample.key_expr), payload
+        return None
+
+    def wake(self) -> None:
+        self._session.put(self._wake_key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)

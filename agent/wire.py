@@ -83,6 +83,10 @@ class Keys:
     def command(self, agent: int) -> str:
         return f"{self.prefix}/cmd/{agent}"
 
+    def commands(self) -> str:
+        """Every agent's command key (the world's one channel of commands)."""
+        return f"{self.prefix}/cmd/*"
+
     def status(self) -> str:
         return f"{self.prefix}/status"
 

@@ -84,14 +84,26 @@ def run_world(
     faults = Faults(scenario.faults, scenario.dt, scenario.seed)
     command_inbox = CommandInbox(n, faults)
     live = LiveFaults(faults, n)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
     rejected: Counter = Counter()
     agent_ids = range(1, n + 1)
+    send_beat = transport.publisher(keys.world_beat())
+    beat = codec.heartbeat(0)
+    heartbeat = Heartbeat(lambda: send_beat(beat))
+    # commands wait in one channel for the loop's thread; the rare inputs (tokens, fault
+    # requests) come by callback and wake it (heartbeat.alarm also keeps its deadlines)
+    commands_in = transport.channel(keys.commands())
+    sender_of = {keys.command(i): i for i in agent_ids}
+    rare: queue.SimpleQueue = queue.SimpleQueue()
 
-    for i in agent_ids:
-        transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
-    transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
-    transport.subscribe(keys.fault_requests(), lambda key, payload: inbox.put((CONTROL, payload)))
+    def rare_input(item) -> None:
+        rare.put(item)
+        heartbeat.alarm.interrupt()
+
+    def rare_waiting() -> bool:
+        return not rare.empty()
+
+    transport.watch_tokens(keys.alive_agents(), lambda key, alive: rare_input((TOKEN, (key, alive))))
+    transport.subscribe(keys.fault_requests(), lambda key, payload: rare_input((CONTROL, payload)))
     ready: dict[int, int] = {}  # agent -> its pid (READY)
     # an agent process on this host that is not stopped is slow, not frozen
     liveness = PeerWatch(agent_ids, crash_after_s=GONE_AFTER_S, frozen_after_s=scenario.liveness.frozen_after_s,
@@ -112,9 +124,7 @@ def run_world(
     send_status = transport.publisher(keys.status())
     send_change = transport.publisher(keys.fault_changes())
     send_reply = transport.publisher(keys.fault_replies())
-    send_beat = transport.publisher(keys.world_beat())
-    beat = codec.heartbeat(0)
-    heartbeat = Heartbeat(lambda: send_beat(beat)).start()
+    heartbeat.start()
     transport.declare_token(keys.alive_world())
 
     alive: set[int] = set()
@@ -127,13 +137,26 @@ def run_world(
                 liveness.forget(e.peer)
             raise _Lost(events)
 
+    def next_input(timeout: float):
+        """``(source, payload)``: a rare input first, else a command (source: its agent, None
+        for a key of no agent) within ``timeout`` s; None when nothing came."""
+        if not rare.empty():
+            return rare.get()
+        got = commands_in.try_recv() or heartbeat.alarm.receive(commands_in, timeout, rare_waiting)
+        if got is not None:
+            return sender_of.get(got[0]), got[1]
+        return rare.get() if not rare.empty() else None
+
     def receive(timeout: float):
         check_liveness()
-        try:
-            source, payload = inbox.get(timeout=liveness.wait_limit(timeout, time.monotonic()))
-        except queue.Empty:
+        got = next_input(liveness.wait_limit(timeout, time.monotonic()))
+        if got is None:
             check_liveness()
-            raise _Silence from None
+            raise _Silence
+        source, payload = got
+        if source is None:
+            rejected["key"] += 1  # a put on a command key of no agent of the run
+            return None
         if source == TOKEN:
             key, is_alive = payload
             agent = Keys.agent_of(key)
@@ -327,7 +350,7 @@ def run_world(
 
     # a lost agent (a frozen one keeps its token for the Zenoh lease) is not waited for
     alive.difference_update(loss["agent"] for loss in losses)
-    _await_departures(inbox, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
+    _await_departures(rare, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
     heartbeat.stop()
 
     if failure is not None:
@@ -346,7 +369,7 @@ def run_world(
     return write_results(out, scenario, recorder, extra)
 
 
-def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: float, repeat_s: float, resend) -> None:
+def _await_departures(rare: queue.SimpleQueue, alive: set[int], timeout_s: float, repeat_s: float, resend) -> None:
     """Return once every agent that announced itself has left (its liveliness token is
     gone; agents leave on STOP), or after ``timeout_s``; STOP goes again (``resend(i)``) to
     the agents still there, backing off from ``repeat_s``, since on a lossy link it can be lost.
@@ -355,7 +378,7 @@ def _await_departures(inbox: queue.SimpleQueue, alive: set[int], timeout_s: floa
     dying, and over Zenoh that drop can overtake the STOP sent just before it."""
     def take(timeout: float) -> None:
         try:
-            source, payload = inbox.get(timeout=timeout)
+            source, payload = rare.get(timeout=timeout)
         except queue.Empty:
             return
         if source == TOKEN:

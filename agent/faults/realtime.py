@@ -209,6 +209,9 @@ class _FaultyTransport(Transport):
     def subscribe(self, key: str, callback: Callback) -> None:
         self.inner.subscribe(key, self.layer.receiver(key, callback))
 
+    def channel(self, key: str):
+        raise TypeError("realtime faults act in the transport's callbacks: subscribe, not channel")
+
     def declare_token(self, key: str) -> None:
         self.inner.declare_token(key)
 
