@@ -33,13 +33,13 @@ def test_every_switch_is_an_ablation_step_and_each_step_adds_one():
 
 
 def test_a_stack_is_read_from_its_names_and_refuses_what_cannot_be():
-    stack = Stack.of(["callbacks", "envelope"])
-    assert stack == Stack(callbacks=True, envelope=True)
-    assert stack.args() == ("--with", "callbacks", "--with", "envelope")
+    stack = Stack.of(["envelope", "transport"])
+    assert stack == Stack(envelope=True, transport=True)
+    assert stack.args() == ("--with", "envelope", "--with", "transport")
     with pytest.raises(ValueError, match=r"unknown switch\(es\) \['fast'\]"):
         Stack.of(["fast"])
-    with pytest.raises(ValueError, match="transport delivers by callback, so it needs callbacks"):
-        Stack(transport=True)
+    with pytest.raises(ValueError, match="deadlines wake a transport channel from the heartbeat thread"):
+        Stack(transport=True, deadlines=True)
 
 
 def test_the_ablation_pairs_each_step_with_the_one_it_adds_to(monkeypatch):
@@ -51,23 +51,24 @@ def test_the_ablation_pairs_each_step_with_the_one_it_adds_to(monkeypatch):
     steps = {s["step"]: s for s in ablation["steps"]}
     assert list(steps) == ["bare", *(f"+ {name}" for name in ABLATION), "ceiling", "real"]
     assert steps["bare"]["against"] is None and steps["bare"]["by_n"]["5"]["over_bare"] == 1.0
-    first = steps["+ callbacks"]["by_n"]["5"]
-    assert steps["+ callbacks"]["against"] == "bare"
+    first = steps["+ envelope"]["by_n"]["5"]
+    assert steps["+ envelope"]["against"] == "bare"
     assert first["ticks_per_s"] == 250.0
     np.testing.assert_allclose(first["over_against_per_repeat"], [250 / 400, 250 / 500, 250 / 600])
     assert first["over_bare"] == pytest.approx(0.5) and first["over_against"] == pytest.approx(0.5)
-    assert steps["+ envelope"]["by_n"]["5"]["over_against"] == 1.0
+    assert steps["+ transport"]["by_n"]["5"]["over_against"] == 1.0
+    assert steps["+ deadlines"]["against"] == "+ heartbeats"
     assert steps["ceiling"]["against"] == "+ zygote"
     np.testing.assert_allclose(steps["ceiling"]["by_n"]["5"]["over_against_per_repeat"], [0.4, 0.8, 1.2])
-    assert steps["real"]["against"] == "+ heartbeats"
+    assert steps["real"]["against"] == "+ deadlines"
     assert steps["real"]["by_n"]["5"]["over_against"] == pytest.approx(0.24)  # 50, 60, 240 over 250
     assert steps["real"]["by_n"]["5"]["over_bare"] == pytest.approx(0.125)
     page = bench_markdown(result)
     assert "## Ablation: from bare Zenoh to a real run" in page
     assert "| step | against | N = 5 |" in page
-    assert "| + callbacks | bare | 250 (x0.50, x0.50) |" in page
+    assert "| + envelope | bare | 250 (x0.50, x0.50) |" in page
     assert "| ceiling | + zygote | 200 (x0.40, x0.80) |" in page
-    assert "| real | + heartbeats | 60 (x0.12, x0.24) |" in page
+    assert "| real | + deadlines | 60 (x0.12, x0.24) |" in page
 
 
 def test_an_ablation_outside_the_bench_s_n_is_refused_before_the_bench(monkeypatch):

@@ -310,3 +310,49 @@ def _not_zombie(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_the_alarm_ends_a_blocked_receive_at_its_deadline_on_an_interrupt_or_a_pending_input():
+    from zflock.agent.seam import MemoryBus, MemoryTransport
+
+    bus = MemoryBus()
+    transport = MemoryTransport(bus)
+    channel = transport.channel("k")
+    send = transport.publisher("k")
+    with Heartbeat(lambda: None, period_s=0.01) as heartbeat:
+        alarm = heartbeat.alarm
+        send(b"queued")
+        assert alarm.receive(channel, 5.0) == ("k", b"queued")
+        started = time.monotonic()
+        assert alarm.receive(channel, 0.05) is None  # nothing came: the deadline woke it
+        assert time.monotonic() - started >= 0.05
+        assert alarm.receive(channel, 0.0) is None  # no wait: a look
+        assert alarm.receive(channel, 60.0, pending=lambda: True) is None  # a rare input waits: no block
+        threading.Timer(0.05, alarm.interrupt).start()
+        started = time.monotonic()
+        assert alarm.receive(channel, 60.0) is None  # interrupted long before its deadline
+        assert time.monotonic() - started < 60.0
+
+
+def test_an_alarm_earlier_than_the_threads_next_look_cuts_its_sleep_short():
+    from zflock.agent.heartbeat import Alarm
+    from zflock.agent.seam import MemoryChannel
+
+    alarm, channel, stop = Alarm(), MemoryChannel(), threading.Event()
+
+    def keeper():  # a thread that would otherwise look again only in 60 s
+        while not stop.is_set():
+            alarm.sleep(60.0)
+
+    thread = threading.Thread(target=keeper)
+    thread.start()
+    try:
+        # armed before the keeper plans its sleep (it sees the deadline), then while it sleeps
+        # (the deadline pokes it): either way woken at 0.05 s, not after 60
+        assert alarm.receive(channel, 0.05) is None
+        time.sleep(0.2)
+        assert alarm.receive(channel, 0.05) is None
+    finally:
+        stop.set()
+        alarm.stop()
+        thread.join()

@@ -47,3 +47,28 @@ def test_the_seam_and_its_memory_twin_import_no_zenoh():
     probe = "import sys, zflock.agent.seam; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_memory_channel_queues_matching_payloads_in_order_and_wakes():
+    from zflock.agent.seam import wake_key
+
+    bus = MemoryBus()
+    a, b = MemoryTransport(bus), MemoryTransport(bus)
+    channel = b.channel("run/cmd/*")
+    assert channel.try_recv() is None
+    a.publisher("run/cmd/2")(b"x")
+    a.publisher("run/sense/2")(b"not for it")
+    a.publisher("run/cmd/1")(b"y")
+    channel.wake()
+    assert channel.recv() == ("run/cmd/2", b"x")
+    assert channel.recv() == ("run/cmd/1", b"y")
+    assert channel.recv() is None  # the wake
+    channel.wake()
+    a.publisher("run/cmd/3")(b"z")
+    assert channel.try_recv() == ("run/cmd/3", b"z")  # try_recv skips wakes
+    assert channel.try_recv() is None
+    assert wake_key("run/cmd/*") == "run/cmd/wake" and wake_key("run/**") == "run/wake"
+    assert key_matches("run/cmd/*", wake_key("run/cmd/*"))
+    b.close()
+    a.publisher("run/cmd/1")(b"after close")
+    assert channel.try_recv() is None

@@ -80,3 +80,55 @@ def test_an_unreachable_router_is_one_line_exit_2(tmp_path, command):
     ]
     assert not (tmp_path / "w").exists()
     assert project_processes() == []
+
+
+def _session(listen=(), connect=()):
+    import zenoh
+
+    return zenoh.open(zenoh_config("peer", listen=list(listen), connect=list(connect)))
+
+
+@pytest.mark.processes
+def test_a_zenoh_channel_receives_on_the_callers_thread_and_its_wake_stays_in_the_session():
+    import threading
+    import time
+
+    from zflock.agent.transport import ZenohTransport
+    from zflock.tools.launcher import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with _session(listen=[ep]) as s1, _session(connect=[ep]) as s2, \
+            ZenohTransport(s1) as here, ZenohTransport(s2) as there:
+        mine = here.channel("t/cmd/*")
+        theirs = there.channel("t/cmd/*")  # another session subscribed to the very key of the wake
+        send = there.publisher("t/cmd/1")
+        seen_there = here.publisher("t/cmd/2")
+        for channel, put in ((mine, send), (theirs, seen_there)):
+            deadline = time.monotonic() + 10
+            while channel.try_recv() is None:  # the route is proven, not assumed
+                assert time.monotonic() < deadline
+                put(b"hello")
+                time.sleep(0.01)
+        while mine.try_recv() is not None or theirs.try_recv() is not None:
+            pass  # drop the surplus hellos (each side may still get some)
+
+        got = []
+        blocked = threading.Thread(target=lambda: got.append(mine.recv()))
+        blocked.start()
+        mine.wake()
+        blocked.join(timeout=10)
+        assert not blocked.is_alive() and got == [None]  # a blocked recv() returns for the wake
+
+        mine.wake()
+        seen_there(b"after the wake")  # reliable and in order: a wake sent out would come first
+        assert theirs.recv() == ("t/cmd/2", b"after the wake")
+        assert theirs.try_recv() is None
+        mine.wake()
+        send(b"data")
+        items, deadline = [], time.monotonic() + 10
+        while len(items) < 2:
+            assert time.monotonic() < deadline
+            item = mine.try_recv()
+            items += [item] if item is not None else []
+        # the session's own put reached it too; the two queued wakes were skipped
+        assert items == [("t/cmd/2", b"after the wake"), ("t/cmd/1", b"data")]

@@ -21,7 +21,6 @@ by :func:`zflock.tools.ceiling.run_pattern`); :func:`run_bare` runs one.
 from __future__ import annotations
 
 import json
-import queue
 import sys
 import time
 from dataclasses import dataclass, fields, replace
@@ -44,6 +43,7 @@ from zflock.tools.ceiling import (
 from zflock.world.scenario_file import load_scenario
 
 POLL_S = 0.005  # HELLO and the look for tick 0 or for tokens: before the measured loop only
+REPEAT_S = 0.02  # the deadline of every receive with ``deadlines`` (a run's repeat_s)
 QUEUE_CAP = 4096  # FifoChannel capacity: far more than one tick's messages on a key
 
 
@@ -51,13 +51,12 @@ QUEUE_CAP = 4096  # FifoChannel capacity: far more than one tick's messages on a
 class Stack:
     """What is added to the bare pattern; every switch off is bare Zenoh."""
 
-    callbacks: bool = False
-    """Python callbacks into a SimpleQueue per subscription, not FifoChannel + recv()."""
     envelope: bool = False
     """The project's envelope (:class:`agent.wire.Codec`) with real-sized bodies, not small maps."""
     transport: bool = False
     """:class:`agent.transport.ZenohTransport`: publishers that block on congestion, samples
-    copied to bytes and keys to str in the callback (needs ``callbacks``)."""
+    taken from its channels (:meth:`~agent.transport.ZenohTransport.channel`) as (str key,
+    bytes), empty ones skipped as wakes."""
     graph: bool = False
     """Links along the formation graph without gossip, not a gossip mesh through the world."""
     zygote: bool = False
@@ -65,10 +64,15 @@ class Stack:
     heartbeats: bool = False
     """Heartbeat threads (agent/heartbeat.py) and their subscribers, as in a real run (the
     ceiling has none)."""
+    deadlines: bool = False
+    """Every receive with a deadline, as the real loops wait: armed on the heartbeat's
+    :class:`agent.heartbeat.Alarm` (``REPEAT_S``, a run's first repeat), which wakes the
+    channel when it passes (needs ``transport`` and ``heartbeats``)."""
 
     def __post_init__(self):
-        if self.transport and not self.callbacks:
-            raise ValueError("Stack: transport delivers by callback, so it needs callbacks")
+        if self.deadlines and not (self.transport and self.heartbeats):
+            raise ValueError("Stack: deadlines wake a transport channel from the heartbeat thread, "
+                             "so they need transport and heartbeats")
 
     @classmethod
     def of(cls, names: list[str]) -> "Stack":
@@ -87,11 +91,11 @@ class Stack:
 
 # in the order the ablation adds them: the ceiling's messaging first, then how processes are
 # linked and started, then what only a real run has
-ABLATION = ("callbacks", "envelope", "transport", "graph", "zygote", "heartbeats")
+ABLATION = ("envelope", "transport", "graph", "zygote", "heartbeats", "deadlines")
 
 
 def ablation_steps() -> list[tuple[str, Stack]]:
-    """``[("bare", Stack()), ("+ callbacks", ...), ...]``: each step adds one switch to the last."""
+    """``[("bare", Stack()), ("+ envelope", ...), ...]``: each step adds one switch to the last."""
     steps = [("bare", Stack())]
     for name in ABLATION:
         steps.append((f"+ {name}", replace(steps[-1][1], **{name: True})))
@@ -99,13 +103,13 @@ def ablation_steps() -> list[tuple[str, Stack]]:
 
 
 # the rows of the ablation table: each step and the step it is compared with; the ceiling
-# is bare with every switch but heartbeats plus its own handshake and one inbox per process,
-# a real run is the ceiling plus heartbeats, the control law, the world model and recording
+# is "+ zygote" plus its own handshake and the dispatch of its receive loops, a real run is
+# the last step plus liveness judgement, repeats, the control law, the world model and
+# recording
 ABLATION_CHAIN = (
-    *((label, previous) for (label, _), (previous, _) in zip(ablation_steps()[1:-1], ablation_steps()[:-2])),
-    ("+ heartbeats", "+ zygote"),
+    *((label, previous) for (label, _), (previous, _) in zip(ablation_steps()[1:], ablation_steps())),
     ("ceiling", "+ zygote"),
-    ("real", "+ heartbeats"),
+    ("real", ablation_steps()[-1][0]),
 )
 
 
@@ -185,37 +189,31 @@ class Messages:
 
 class Receiver:
     """The payloads of one key, in order: ``recv()`` blocks, ``poll()`` returns None when
-    there is none. FifoChannel, or a Python callback filling a SimpleQueue (``callbacks``),
-    through ZenohTransport (``transport``)."""
+    there is none. A FifoChannel subscriber, or a ZenohTransport channel (``transport``),
+    waited on with a deadline on ``alarm`` (``deadlines``)."""
 
-    def __init__(self, session: zenoh.Session, transport: ZenohTransport, stack: Stack, key: str):
-        self.sub = None
+    def __init__(self, session: zenoh.Session, transport: ZenohTransport, stack: Stack, key: str, alarm=None):
         if stack.transport:
-            self.queue = queue.SimpleQueue()
-            transport.subscribe(key, lambda _key, payload: self.queue.put(payload))
-        elif stack.callbacks:
-            self.queue = queue.SimpleQueue()
-            self.sub = session.declare_subscriber(key, self.queue.put)
+            self.channel = transport.channel(key)
         else:
             self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(QUEUE_CAP))
-        self.channel = not stack.callbacks
-        self.copied = stack.transport
-
-    def _bytes(self, item) -> bytes:
-        return item if self.copied else item.payload.to_bytes()
+        self.transport = stack.transport
+        self.alarm = alarm if stack.deadlines else None
 
     def recv(self) -> bytes:
-        return self._bytes(self.sub.recv() if self.channel else self.queue.get())
+        if not self.transport:
+            return self.sub.recv().payload.to_bytes()
+        while True:
+            item = self.channel.recv() if self.alarm is None else self.alarm.receive(self.channel, REPEAT_S)
+            if item is not None:
+                return item[1]
 
     def poll(self) -> bytes | None:
-        if self.channel:
-            item = self.sub.try_recv()
-        else:
-            try:
-                item = self.queue.get_nowait()
-            except queue.Empty:
-                item = None
-        return None if item is None else self._bytes(item)
+        if not self.transport:
+            sample = self.sub.try_recv()
+            return None if sample is None else sample.payload.to_bytes()
+        item = self.channel.try_recv()
+        return None if item is None else item[1]
 
 
 def _publisher(session: zenoh.Session, transport: ZenohTransport, stack: Stack, key: str):
@@ -223,7 +221,7 @@ def _publisher(session: zenoh.Session, transport: ZenohTransport, stack: Stack, 
 
 
 def _heartbeat(session, transport, stack: Stack, messages: Messages, own_key: str, peers_key: str):
-    """(a running heartbeat beating on ``own_key``, the subscription hearing ``peers_key``), or
+    """(a heartbeat, not started, beating on ``own_key``, the subscription hearing ``peers_key``), or
     (None, None) without ``heartbeats``."""
     if not stack.heartbeats:
         return None, None
@@ -234,7 +232,7 @@ def _heartbeat(session, transport, stack: Stack, messages: Messages, own_key: st
         heard = transport.subscribe(peers_key, lambda _key, payload: payload == beat)
     else:
         heard = session.declare_subscriber(peers_key, lambda sample: sample.payload.to_bytes() == beat)
-    return Heartbeat(lambda: send(beat)).start(), heard
+    return Heartbeat(lambda: send(beat)), heard
 
 
 # --------------------------------------------------------------------------------------
@@ -250,9 +248,12 @@ def bare_world(scenario, session, transport, stack: Stack, run_id: str) -> dict:
     alive = session.liveliness().declare_subscriber(keys.alive_agents(), zenoh.handlers.FifoChannel(QUEUE_CAP),
                                                    history=True)
     send = {i: _publisher(session, transport, stack, keys.sense(i)) for i in ids}
-    commands = {i: Receiver(session, transport, stack, keys.command(i)) for i in ids}
-    templates = {i: _sensing_template(scenario, i - 1) for i in ids}
     heartbeat, _heard = _heartbeat(session, transport, stack, messages, keys.world_beat(), keys.agent_beats())
+    alarm = heartbeat.alarm if heartbeat is not None else None
+    commands = {i: Receiver(session, transport, stack, keys.command(i), alarm) for i in ids}
+    templates = {i: _sensing_template(scenario, i - 1) for i in ids}
+    if heartbeat is not None:
+        heartbeat.start()
     try:
         return _drive(scenario, session, stack, messages, alive, send, commands, templates, heartbeat)
     finally:
@@ -317,10 +318,12 @@ def bare_agent(cfg, session, transport, stack: Stack) -> dict:
     messages = Messages(stack, cfg.run_id, cfg.n_estimates, me)
     send_estimate = _publisher(session, transport, stack, keys.estimate(me))
     send_command = _publisher(session, transport, stack, keys.command(me))
-    sense = Receiver(session, transport, stack, keys.sense(me))
-    estimates = {j: Receiver(session, transport, stack, keys.estimate(j)) for j in neighbours}
     heartbeat, _heard = _heartbeat(session, transport, stack, messages, keys.agent_beat(me), keys.world_beat())
+    alarm = heartbeat.alarm if heartbeat is not None else None
+    sense = Receiver(session, transport, stack, keys.sense(me), alarm)
+    estimates = {j: Receiver(session, transport, stack, keys.estimate(j), alarm) for j in neighbours}
     if heartbeat is not None:
+        heartbeat.start()
         send_estimate, send_command = heartbeat.counting(send_estimate), heartbeat.counting(send_command)
 
     try:

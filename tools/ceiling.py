@@ -7,8 +7,10 @@ neighbours j < i: links along the formation graph only), exchange per tick the m
 real run with the same keys and sizes: SENSE world -> agent, ESTIMATE agent -> each graph
 neighbour, COMMAND agent -> world, tick k+1 only after every command of tick k. Messages are
 packed by :class:`agent.wire.Codec` (same envelope, same body shapes) and sent through
-:class:`agent.transport.ZenohTransport`; receivers read the envelope (msgpack) and nothing
-else. There is no world model, no recording, no body validation and no control step, so the
+:class:`agent.transport.ZenohTransport`, taken from its channels on the loop's thread as a
+real run takes them (the world's commands from one ``cmd/*`` channel), with deadlines kept
+by a heartbeat thread that beats nothing (the ceiling has no heartbeats); receivers read the
+envelope (msgpack) and nothing else. There is no world model, no recording, no body validation and no control step, so the
 tick rate it reaches is what the message pattern alone allows on this machine. Readiness is
 proven with the same HELLO / PROBE / READY handshake as a real run; agents announce
 themselves with liveliness tokens and the world leaves last, as in a real run.
@@ -34,6 +36,7 @@ import numpy as np
 import zenoh
 
 from zflock.agent.config import AgentConfig
+from zflock.agent.heartbeat import RESTING_BEAT_S, Heartbeat
 from zflock.agent.lifecycle import cpu_since, cpu_times, die_with_parent, end_on_signals, process_usage
 from zflock.agent.readiness import Backoff, probe_until_ready, resend_until
 from zflock.agent.transport import ZenohTransport, zenoh_config
@@ -83,6 +86,12 @@ def _sensing_template(scenario, agent: int) -> Sensing:
 # The two processes
 
 
+def _deadline_keeper() -> Heartbeat:
+    """A heartbeat thread that beats nothing: it only keeps the receive deadlines (its
+    :attr:`Heartbeat.alarm`), looking every ``RESTING_BEAT_S`` at most."""
+    return Heartbeat(lambda: None, period_s=RESTING_BEAT_S)
+
+
 def ceiling_world(scenario, transport, run_id: str) -> dict:
     """Drive ``scenario.ticks`` lockstep rounds; returns the measurements."""
     keys = Keys(run_id)
@@ -90,10 +99,16 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
     codec = Codec(run_id, k)
     n = scenario.n
     ids = range(1, n + 1)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    for i in ids:
-        transport.subscribe(keys.command(i), lambda key, payload, i=i: inbox.put((i, payload)))
-    transport.watch_tokens(keys.alive_agents(), lambda key, alive: inbox.put((TOKEN, (key, alive))))
+    keeper = _deadline_keeper()
+    commands = transport.channel(keys.commands())
+    sender_of = {keys.command(i): i for i in ids}
+    tokens: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_token(key: str, alive: bool) -> None:
+        tokens.put((TOKEN, (key, alive)))
+        keeper.alarm.interrupt()
+
+    transport.watch_tokens(keys.alive_agents(), on_token)
     send = {i: transport.publisher(keys.sense(i)) for i in ids}
     alive: set[int] = set()
 
@@ -107,12 +122,30 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
         return None if head is None or head[1] != source else head
     templates = {i: _sensing_template(scenario, i - 1) for i in ids}
 
-    def receive(timeout: float):
-        try:
-            return take(*inbox.get(timeout=timeout))
-        except queue.Empty:
-            return None
+    def next_input(timeout: float):
+        """(source, payload): a token change first, else a command within ``timeout`` s; None."""
+        if not tokens.empty():
+            return tokens.get()
+        got = keeper.alarm.receive(commands, timeout, lambda: not tokens.empty())
+        if got is not None:
+            return sender_of.get(got[0]), got[1]
+        return tokens.get() if not tokens.empty() else None
 
+    def receive(timeout: float):
+        got = next_input(timeout)
+        return None if got is None else take(*got)
+
+    keeper.start()
+    try:
+        return _drive(scenario, codec, send, templates, next_input, take, receive, alive)
+    finally:
+        keeper.stop()
+
+
+def _drive(scenario, codec, send, templates, next_input, take, receive, alive) -> dict:
+    """The readiness and the lockstep loop of :func:`ceiling_world`."""
+    n = scenario.n
+    ids = range(1, n + 1)
     start = time.perf_counter()
     ready: set[int] = set()
     probe = codec.probe()
@@ -143,11 +176,14 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
                 sense_bytes += len(payload)
                 send[i](payload)
             answered: set[int] = set()
+            silent_until = time.monotonic() + SILENCE_TIMEOUT_S
             while len(answered) < n:
-                try:
-                    source, payload = inbox.get(timeout=SILENCE_TIMEOUT_S)
-                except queue.Empty:
-                    raise CeilingError(f"tick {tick}: no command from agents {sorted(set(ids) - answered)}") from None
+                got = next_input(silent_until - time.monotonic())
+                if got is None:
+                    if time.monotonic() >= silent_until:
+                        raise CeilingError(f"tick {tick}: no command from agents {sorted(set(ids) - answered)}")
+                    continue
+                source, payload = got
                 head = take(source, payload)
                 if head is not None and head[0] == Kind.COMMAND and head[2] == tick:
                     answered.add(source)
@@ -161,10 +197,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
     # leave last, as the real world does: agents leave on STOP and their tokens go
     deadline = time.monotonic() + EXIT_GRACE_S
     while alive and time.monotonic() < deadline:
-        try:
-            take(*inbox.get(timeout=max(0.0, deadline - time.monotonic())))
-        except queue.Empty:
-            break
+        receive(deadline - time.monotonic())
     return {
         "ticks": scenario.ticks,
         "ready_s": ready_s,
@@ -182,10 +215,9 @@ def ceiling_agent(cfg, transport) -> dict:
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     me, neighbours = cfg.agent_id, set(cfg.neighbours)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    transport.subscribe(keys.sense(me), lambda key, payload: inbox.put((WORLD_ID, payload)))
-    for j in neighbours:
-        transport.subscribe(keys.estimate(j), lambda key, payload, j=j: inbox.put((j, payload)))
+    channels = {WORLD_ID: transport.channel(keys.sense(me))} | {j: transport.channel(keys.estimate(j)) for j in neighbours}
+    polled = list(channels.items())
+    keeper = _deadline_keeper()
     send_estimate = transport.publisher(keys.estimate(me))
     send_command = transport.publisher(keys.command(me))
     transport.declare_token(keys.alive_agent(me))
@@ -196,13 +228,23 @@ def ceiling_agent(cfg, transport) -> dict:
     senses: set[int] = set()
     stopped = False
 
-    def receive(timeout: float) -> bool:
-        """Take one message; False on timeout."""
+    def next_input(timeout: float, focus: int):
+        """(source, payload): any queued sample, else the first on ``focus``'s channel within
+        ``timeout`` s; None."""
+        for source, channel in polled:
+            got = channel.try_recv()
+            if got is not None:
+                return source, got[1]
+        got = keeper.alarm.receive(channels[focus], timeout)
+        return None if got is None else (focus, got[1])
+
+    def receive(timeout: float, focus: int = WORLD_ID) -> bool:
+        """Take one message; False when none came (the timeout passed, or the wait was cut short)."""
         nonlocal stopped
-        try:
-            source, payload = inbox.get(timeout=timeout)
-        except queue.Empty:
+        got = next_input(timeout, focus)
+        if got is None:
             return False
+        source, payload = got
         head = _header(payload, cfg.run_id)
         if head is None or head[1] != source:
             return True
@@ -226,30 +268,31 @@ def ceiling_agent(cfg, transport) -> dict:
         if -1 in senses and neighbours <= set().union(*heard.values()):
             send_command(ready)
 
-    if not resend_until(lambda: 0 in senses or stopped, announce, receive, Backoff(RETRY_S),
-                        time.monotonic() + READY_TIMEOUT_S):
-        raise CeilingError(f"ceiling agent {me}: not ready after {READY_TIMEOUT_S:g} s")
-
-    estimate_bytes = 0
-    ticks = 0
-    lockstep_cpu_start = cpu_times()
-    if not stopped:
-        payload = codec.estimate(Estimate(me, 0, zeros, velocity))
-        send_estimate(payload)
-    while not stopped:
-        tick = ticks
-        while not stopped and not (tick in senses and neighbours <= heard.get(tick, set())):
-            if not receive(SILENCE_TIMEOUT_S):
-                raise CeilingError(f"ceiling agent {me}: nothing for tick {tick} within {SILENCE_TIMEOUT_S:g} s")
-        if stopped:
-            break
-        heard.pop(tick, None)
-        senses.discard(tick)
-        payload = codec.estimate(Estimate(me, tick + 1, zeros, velocity))
-        estimate_bytes += len(payload)
-        send_estimate(payload)
-        send_command(codec.command(Command(me, tick, 0.0, 0.0, 0.0, u, zeros)))
-        ticks += 1
+    with keeper:
+        if not resend_until(lambda: 0 in senses or stopped, announce, receive, Backoff(RETRY_S),
+                            time.monotonic() + READY_TIMEOUT_S):
+            raise CeilingError(f"ceiling agent {me}: not ready after {READY_TIMEOUT_S:g} s")
+        estimate_bytes = 0
+        ticks = 0
+        lockstep_cpu_start = cpu_times()
+        if not stopped:
+            send_estimate(codec.estimate(Estimate(me, 0, zeros, velocity)))
+        while not stopped:
+            tick = ticks
+            silent_until = time.monotonic() + SILENCE_TIMEOUT_S
+            while not stopped and not (tick in senses and (missing := neighbours - heard.get(tick, set())) == set()):
+                focus = min(missing) if tick in senses else WORLD_ID
+                if not receive(silent_until - time.monotonic(), focus) and time.monotonic() >= silent_until:
+                    raise CeilingError(f"ceiling agent {me}: nothing for tick {tick} within {SILENCE_TIMEOUT_S:g} s")
+            if stopped:
+                break
+            heard.pop(tick, None)
+            senses.discard(tick)
+            payload = codec.estimate(Estimate(me, tick + 1, zeros, velocity))
+            estimate_bytes += len(payload)
+            send_estimate(payload)
+            send_command(codec.command(Command(me, tick, 0.0, 0.0, 0.0, u, zeros)))
+            ticks += 1
     return {
         "agent": me,
         "ticks": ticks,
