@@ -23,6 +23,7 @@ import threading
 import time
 from typing import Callable
 
+from zflock.agent.lifecycle import proc_stat
 from zflock.agent.seam import Channel
 
 HEARTBEAT_S = 0.02
@@ -167,9 +168,5 @@ def running_here(pid: int | None) -> bool:
     dead; False where there is no procfs, or for None."""
     if pid is None:
         return False
-    try:
-        with open(f"/proc/{pid}/stat") as stat:
-            state = stat.read().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state not in ("T", "t", "Z", "X")
+    fields = proc_stat(pid)
+    return fields is not None and fields[0] not in ("T", "t", "Z", "X")

@@ -40,13 +40,26 @@ def die_with_parent(parent_pid: int | None) -> None:
         raise SystemExit(1)
 
 
-def _parent_of(pid: int) -> int | None:
-    """The parent pid of process ``pid`` (from /proc); None when it cannot be read."""
+def proc_stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state first, then the parent
+    pid; utime and stime are ``[11]`` and ``[12]``); None when gone or without procfs."""
     try:
         with open(f"/proc/{pid}/stat") as stat:
-            return int(stat.read().rsplit(")", 1)[1].split()[1])
-    except (OSError, IndexError, ValueError):
+            return stat.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
         return None
+
+
+def cpu_ticks(pid: int) -> int | None:
+    """User plus system CPU time of process ``pid`` so far, in clock ticks; None when gone."""
+    fields = proc_stat(pid)
+    return int(fields[11]) + int(fields[12]) if fields else None
+
+
+def _parent_of(pid: int) -> int | None:
+    """The parent pid of process ``pid`` (from /proc); None when it cannot be read."""
+    fields = proc_stat(pid)
+    return int(fields[1]) if fields else None
 
 
 def signal_group(pid: int, sig: int) -> None:

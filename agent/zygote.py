@@ -226,16 +226,27 @@ class _Server:
         after TERM_GRACE_S; report each end."""
         for sig in (signal.SIGTERM, signal.SIGCONT):
             for pid in self.live:
-                signal_group(pid, sig)
+                _signal_child(pid, sig)
         deadline = time.monotonic() + TERM_GRACE_S
         while self.live and time.monotonic() < deadline:
             select.select([self.wake_r], [], [], max(0.0, deadline - time.monotonic()))
             self.reap()
         for pid in list(self.live):
-            signal_group(pid, signal.SIGKILL)
+            _signal_child(pid, signal.SIGKILL)
             _, status = os.waitpid(pid, 0)
             self.live.discard(pid)
             self.reply({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+
+
+def _signal_child(pid: int, sig: int) -> None:
+    """Signal the group of a live child of this process, and the child itself: one forked a
+    moment ago may not lead its group yet (it calls setsid first), and a pid not reaped yet
+    cannot belong to another process."""
+    signal_group(pid, sig)
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
 
 
 def _return_free_memory() -> None:
@@ -333,13 +344,27 @@ class Zygote:
         self._exits: dict[int, int] = {}
         self._forked: set[int] = set()
         self._ended = False
+        self._broken = ""  # why the replies stopped making sense, if they did
+        os.set_blocking(self.popen.stdin.fileno(), False)  # requests are written with a deadline (_send)
         self._requesting = threading.Lock()
         self._reader = threading.Thread(target=self._read, name="zygote replies", daemon=True)
         self._reader.start()
 
     def _read(self) -> None:
+        try:
+            self._take_replies()
+        finally:
+            self._wind_up()
+
+    def _take_replies(self) -> None:
         for line in self.popen.stdout:
-            message = json.loads(line)
+            try:
+                message = json.loads(line)
+            except ValueError:
+                message = None
+            if not isinstance(message, dict):
+                self._broken = f"zygote (pid {self.popen.pid}): not a reply of the protocol: {line[:60]!r}"
+                return
             with self._changed:
                 if "exit" in message:
                     self._exits[message["exit"]] = message["code"]
@@ -349,7 +374,19 @@ class Zygote:
                     self._forked.update([message["pid"]] if "pid" in message else [])
                     self._answers.append(message)
                 self._changed.notify_all()
-        self.popen.wait()
+
+    def _wind_up(self) -> None:
+        """The replies ended (the zygote is gone, or broke the protocol: it is ended here):
+        every child whose end it did not report is killed and counts as killed."""
+        import subprocess
+
+        if self._broken:
+            signal_group(self.popen.pid, signal.SIGKILL)
+        try:
+            self.popen.wait(timeout=TERM_GRACE_S + 2.0)
+        except subprocess.TimeoutExpired:
+            signal_group(self.popen.pid, signal.SIGKILL)
+            self.popen.wait()
         with self._changed:
             for pid in self._forked - self._exits.keys():
                 signal_group(pid, signal.SIGKILL)  # already ending by PDEATHSIG, unless stopped
@@ -363,7 +400,9 @@ class Zygote:
             return self._exits.get(pid)
 
     def gone_text(self) -> str:
-        """What ended the zygote, with the last line of its log."""
+        """What ended the zygote, with the last line of its log (called once it has ended)."""
+        if self._broken:
+            return self._broken
         rc = self.popen.wait()
         try:
             lines = [ln for ln in self.log.read_text(errors="replace").splitlines() if ln.strip()]
@@ -377,10 +416,11 @@ class Zygote:
         request = {"module": module, "argv": argv, "stdout": str(stdout), "stderr": str(stderr), "name": name}
         with self._requesting:
             try:
-                self.popen.stdin.write((json.dumps(request) + "\n").encode())
-                self.popen.stdin.flush()
+                self._send((json.dumps(request) + "\n").encode())
             except (BrokenPipeError, ValueError):
-                self._reader.join()
+                self._reader.join(timeout=2 * TERM_GRACE_S + 2.0)
+                if self._reader.is_alive():
+                    raise ZygoteError(f"zygote (pid {self.popen.pid}): takes no request and does not end") from None
                 raise ZygoteError(self.gone_text()) from None
             with self._changed:
                 self._changed.wait_for(lambda: self._answers or self._ended, SPAWN_TIMEOUT_S)
@@ -392,6 +432,20 @@ class Zygote:
         if "error" in answer:
             raise ZygoteError(f"zygote (pid {self.popen.pid}): {answer['error']}")
         return Forked(self, answer["pid"], [module, *argv])
+
+    def _send(self, data: bytes) -> None:
+        """Write ``data`` on the request pipe within ``SPAWN_TIMEOUT_S`` (a zygote that reads
+        no more must not hold the launcher forever); ZygoteError if it cannot."""
+        fd = self.popen.stdin.fileno()
+        deadline = time.monotonic() + SPAWN_TIMEOUT_S
+        while data:
+            _, writable, _ = select.select([], [fd], [], max(0.0, deadline - time.monotonic()))
+            if not writable:
+                raise ZygoteError(f"zygote (pid {self.popen.pid}): took no request within {SPAWN_TIMEOUT_S:g} s")
+            try:
+                data = data[os.write(fd, data):]
+            except BlockingIOError:
+                continue
 
     def close(self) -> None:
         """End the zygote (it ends the children it still has first) and wait for it."""

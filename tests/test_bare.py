@@ -112,3 +112,39 @@ def test_a_failing_bare_run_ends_every_process(tmp_path):
     with pytest.raises(CeilingError, match="world"):
         run_bare(scenario, str(tmp_path / "missing.toml"), tmp_path / "run", Stack(zygote=True))
     assert project_processes() == []
+
+
+@pytest.mark.processes
+def test_a_stuck_bare_run_is_ended_within_its_bound(tmp_path, monkeypatch):
+    """The bare pattern waits with no deadline: a world that uses no CPU (here: stopped) for
+    SILENCE_TIMEOUT_S fails the run, and every process ends."""
+    import os
+    import signal
+    import threading
+    import time
+
+    import zflock.tools.ceiling as ceiling
+    from tests.support import pid_of
+
+    monkeypatch.setattr(ceiling, "SILENCE_TIMEOUT_S", 1.0)
+    scenario, text = lattice_scenario(5, ticks=1_000_000)
+    source = tmp_path / "lattice.toml"
+    source.write_text(text)
+
+    def stop_the_world():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid_of("world"), signal.SIGSTOP)
+                return
+            except AssertionError:  # not started yet
+                time.sleep(0.01)
+
+    stopper = threading.Thread(target=stop_the_world)
+    stopper.start()
+    try:
+        with pytest.raises(CeilingError, match=r"world \(pid \d+\) used no CPU for 1 s: the run is stuck"):
+            run_bare(scenario, str(source), tmp_path / "run", Stack())
+    finally:
+        stopper.join()
+    assert project_processes() == []

@@ -233,3 +233,38 @@ def test_what_the_zygote_preimports_leaves_out_what_a_lockstep_agent_never_runs(
     unneeded = {"zflock.agent.realtime", "zflock.agent.faults.realtime", "zflock.agent.faults.control", "statistics", "decimal", "tomllib", "subprocess", "pathlib",
                 "urllib.parse"}
     assert loaded & unneeded == set()
+
+
+def _fake_zygote(tmp_path: Path, body: str) -> str:
+    """An executable that stands in for the zygote's interpreter (it ignores its arguments)."""
+    script = tmp_path / "fake-python"
+    script.write_text(f"#!/bin/sh\n{body}\n")
+    script.chmod(0o755)
+    return str(script)
+
+
+@pytest.mark.processes
+def test_a_zygote_that_breaks_the_protocol_is_ended_and_named(tmp_path):
+    z = Zygote([CHILD], tmp_path / "zygote.log", python=_fake_zygote(tmp_path, "echo 'not json'; exec sleep 600"))
+    try:
+        with pytest.raises(ZygoteError, match=r"^zygote \(pid \d+\): not a reply of the protocol: b'not json\\n'$"):
+            spawn(z, tmp_path, "exit", "0")
+        assert z.popen.wait(DEADLINE_S) == -signal.SIGKILL  # ended here, not left running
+    finally:
+        z.close()
+
+
+@pytest.mark.processes
+def test_a_zygote_that_reads_no_requests_fails_the_spawn_within_its_bound(tmp_path, monkeypatch):
+    import zflock.agent.zygote as zygote_module
+
+    monkeypatch.setattr(zygote_module, "SPAWN_TIMEOUT_S", 0.5)
+    z = Zygote([CHILD], tmp_path / "zygote.log", python=_fake_zygote(tmp_path, "exec sleep 600"))
+    try:
+        with pytest.raises(ZygoteError, match=r"^zygote \(pid \d+\): no answer within 0.5 s$"):
+            spawn(z, tmp_path, "exit", "0")  # the request fits in the pipe: the answer is waited for
+        with pytest.raises(ZygoteError, match=r"^zygote \(pid \d+\): took no request within 0.5 s$"):
+            spawn(z, tmp_path, "x" * (1 << 17))  # more than the pipe holds: the write is waited for
+    finally:
+        z.close()
+    assert z.popen.returncode == -signal.SIGKILL

@@ -37,7 +37,9 @@ import zenoh
 
 from zflock.agent.config import AgentConfig
 from zflock.agent.heartbeat import RESTING_BEAT_S, Heartbeat
-from zflock.agent.lifecycle import cpu_since, cpu_times, die_with_parent, end_on_signals, process_usage
+from zflock.agent.lifecycle import (
+    cpu_since, cpu_ticks, cpu_times, die_with_parent, end_on_signals, process_usage,
+)
 from zflock.agent.readiness import Backoff, probe_until_ready, resend_until
 from zflock.agent.transport import ZenohTransport, zenoh_config
 from zflock.agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
@@ -426,9 +428,17 @@ def run_pattern(module: str, scenario, scenario_source: str, out: Path, *, world
 
 
 def _supervise(children, world) -> str:
-    """'' once the world and every agent have exited 0, else what went wrong."""
+    """'' once the world and every agent have exited 0, else what went wrong. A world that
+    used no CPU for ``SILENCE_TIMEOUT_S`` is stuck (the bare pattern waits with no deadline:
+    a message that never comes would hold the run forever)."""
     world_done_at = None
+    world_cpu, busy_at = None, time.monotonic()
     while True:
+        cpu = cpu_ticks(world.popen.pid)
+        if cpu != world_cpu:
+            world_cpu, busy_at = cpu, time.monotonic()
+        elif world.popen.poll() is None and time.monotonic() - busy_at > SILENCE_TIMEOUT_S:
+            return f"world (pid {world.popen.pid}) used no CPU for {SILENCE_TIMEOUT_S:g} s: the run is stuck"
         for child in children:
             rc = child.popen.poll()
             if rc is not None and rc != 0:

@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from zflock.agent.lifecycle import die_with_parent, exit_text, signal_group
+from zflock.agent.lifecycle import die_with_parent, exit_text, proc_stat, signal_group
 from zflock.agent.status import zflock_version
 from zflock.agent.wire import WIRE_VERSION
 
@@ -37,17 +37,9 @@ def probe_line(files: list[str]) -> str:
                        "missing": [f for f in files if not os.path.isfile(f)]})
 
 
-def _stat(pid: int) -> list[str] | None:
-    """The fields of /proc/PID/stat after the command name (state first); None when gone."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-
-
 def _start_time(pid: int) -> str | None:
     """The kernel's start time of ``pid``: tells a reused pid apart."""
-    fields = _stat(pid)
+    fields = proc_stat(pid)
     return fields[19] if fields else None
 
 
@@ -105,7 +97,7 @@ def _gone_within(pid: int, timeout: float) -> bool:
     """Whether ``pid`` (not our child) is gone or a zombie within ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        fields = _stat(pid)
+        fields = proc_stat(pid)
         if fields is None or fields[0] == "Z":
             return True
         time.sleep(0.05)
