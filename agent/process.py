@@ -1,6 +1,7 @@
 """The agent process: a thin lockstep loop around :func:`agent.step.agent_step`.
 
-It subscribes to its own sensing key, its neighbours' estimate keys and the run's
+It subscribes to its own sensing key, its neighbours' estimate keys (both through channels
+it takes from on its own thread, :meth:`agent.seam.Transport.channel`) and the run's
 fault-change key only, and publishes only its own estimate and command keys. Readiness is proven before tick 0: the agent sends
 HELLO on its estimate key until the run starts, and reports READY to the world once it has
 heard the world's PROBE and a HELLO (or an estimate) from every neighbour.
@@ -131,17 +132,18 @@ class _Inputs:
         self._polled = list(channels.items())
         self._rare_waiting = lambda: not rare.empty()
 
-    def next(self, timeout: float, focus):
+    def next(self, timeout, focus):
         """``(source, key, payload)``: a rare input first, then any queued sample, else the
         first to arrive on the channel of ``focus`` (the input the loop waits for) within
-        ``timeout`` s; None when nothing came (or the wait was cut short: look again)."""
+        ``timeout()`` s (asked only then); None when nothing came (or the wait was cut short:
+        look again)."""
         if not self.rare.empty():
             return self.rare.get()
         for source, channel in self._polled:
             item = channel.try_recv()
             if item is not None:
                 return source, *item
-        item = self.alarm.receive(self.channels[focus], timeout, self._rare_waiting)
+        item = self.alarm.receive(self.channels[focus], timeout(), self._rare_waiting)
         if item is not None:
             return focus, *item
         return self.rare.get() if not self.rare.empty() else None
@@ -179,7 +181,7 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
         when nothing came within the timeout (or the wait was cut short)."""
         nonlocal world_seen
         check_world()
-        got = inputs.next(liveness.wait_limit(timeout, time.monotonic()), focus)
+        got = inputs.next(lambda: liveness.wait_limit(timeout, time.monotonic()), focus)
         if got is None:
             check_world()
             raise _Silence

@@ -110,6 +110,9 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
         tokens.put((TOKEN, (key, alive)))
         keeper.alarm.interrupt()
 
+    def tokens_waiting() -> bool:
+        return not tokens.empty()
+
     transport.watch_tokens(keys.alive_agents(), on_token)
     send = {i: transport.publisher(keys.sense(i)) for i in ids}
     alive: set[int] = set()
@@ -128,7 +131,7 @@ def ceiling_world(scenario, transport, run_id: str) -> dict:
         """(source, payload): a token change first, else a command within ``timeout`` s; None."""
         if not tokens.empty():
             return tokens.get()
-        got = keeper.alarm.receive(commands, timeout, lambda: not tokens.empty())
+        got = keeper.alarm.receive(commands, timeout, tokens_waiting)
         if got is not None:
             return sender_of.get(got[0]), got[1]
         return tokens.get() if not tokens.empty() else None

@@ -139,17 +139,19 @@ def run_world(
 
     def next_input(timeout: float):
         """``(source, payload)``: a rare input first, else a command (source: its agent, None
-        for a key of no agent) within ``timeout`` s; None when nothing came."""
+        for a key of no agent) within ``timeout`` s, shortened for the liveness judge's next
+        look (asked only when nothing is queued: it looks at every agent); None when nothing came."""
         if not rare.empty():
             return rare.get()
-        got = commands_in.try_recv() or heartbeat.alarm.receive(commands_in, timeout, rare_waiting)
+        got = commands_in.try_recv() or heartbeat.alarm.receive(
+            commands_in, liveness.wait_limit(timeout, time.monotonic()), rare_waiting)
         if got is not None:
             return sender_of.get(got[0]), got[1]
         return rare.get() if not rare.empty() else None
 
     def receive(timeout: float):
         check_liveness()
-        got = next_input(liveness.wait_limit(timeout, time.monotonic()))
+        got = next_input(timeout)
         if got is None:
             check_liveness()
             raise _Silence
