@@ -8,6 +8,7 @@ messages for Zenoh's errors.
 from __future__ import annotations
 
 import json
+import os
 import re
 from typing import Callable
 
@@ -17,6 +18,7 @@ from zflock.agent.seam import Callback, Channel, LivelinessCallback, Transport, 
 
 CLIENT_CONNECT_S = 30
 CHANNEL_CAPACITY = 4096  # samples a channel holds before Zenoh's receiving thread waits for the loop
+WAKE_TOKEN_BYTES = 16  # a channel's wake payload: random, so no message from the network is taken for one
 UDP_HANDSHAKE_MS = 1000
 
 
@@ -138,25 +140,27 @@ class ZenohTransport(Transport):
 
 class ZenohChannel(Channel):
     """A subscriber with a FifoChannel handler: Zenoh queues samples without taking the GIL.
-    A wake is an empty put to a key the channel's expression matches, allowed only to this
-    session's own subscribers (it never leaves the process); no message of the wire is empty."""
+    A wake is a put of the channel's own random token to a key its expression matches,
+    allowed only to this session's own subscribers (it never leaves the process); every
+    other payload, an empty one too, is data (receivers count what does not decode)."""
 
     def __init__(self, session: zenoh.Session, key: str):
         self.subscriber = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
         self._session = session
         self._wake_key = wake_key(key)
+        self._wake = os.urandom(WAKE_TOKEN_BYTES)
 
     def recv(self) -> tuple[str, bytes] | None:
         sample = self.subscriber.recv()
         payload = sample.payload.to_bytes()
-        return (str(sample.key_expr), payload) if payload else None
+        return None if payload == self._wake else (str(sample.key_expr), payload)
 
     def try_recv(self) -> tuple[str, bytes] | None:
         while (sample := self.subscriber.try_recv()) is not None:
             payload = sample.payload.to_bytes()
-            if payload:
+            if payload != self._wake:
                 return str(sample.key_expr), payload
         return None
 
     def wake(self) -> None:
-        self._session.put(self._wake_key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._session.put(self._wake_key, self._wake, allowed_destination=zenoh.Locality.SESSION_LOCAL)

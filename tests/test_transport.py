@@ -132,3 +132,15 @@ def test_a_zenoh_channel_receives_on_the_callers_thread_and_its_wake_stays_in_th
             items += [item] if item is not None else []
         # the session's own put reached it too; the two queued wakes were skipped
         assert items == [("t/cmd/2", b"after the wake"), ("t/cmd/1", b"data")]
+
+
+@pytest.mark.processes
+def test_an_empty_payload_is_data_not_a_wake():
+    from zflock.agent.transport import ZenohTransport
+
+    with _session() as s, ZenohTransport(s) as transport:
+        channel = transport.channel("t/sense/1")
+        transport.publisher("t/sense/1")(b"")  # the session's own subscribers get it at once
+        channel.wake()
+        assert channel.recv() == ("t/sense/1", b"")  # counted by the receiver as undecodable
+        assert channel.recv() is None
