@@ -70,8 +70,9 @@ def run_world(
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
-    While it waits for commands it sends the tick's sensing again ``repeat_s`` after
-    sending it to the agents it has not heard (then at doubling intervals up to
+    While it waits for commands it sends the tick's sensing again ``repeat_s`` (or twice its
+    usual wait for a tick's commands, if longer) after sending it to the agents it has not
+    heard (then at doubling intervals up to
     ``RETRY_CAP_S`` (agent.readiness), as the PROBE of the handshake), and it repeats STOP until the agents have left: over a lossy
     link a lost message is repeated, not waited for forever (receivers key by tick)."""
     keys = Keys(run_id)
@@ -273,6 +274,7 @@ def run_world(
             """How many agents still in the run have not sent their command of ``tick``."""
             return sum(tick not in commands[i - 1] for i in agent_ids if i not in lost)
 
+        typical_wait = 0.0  # smoothed wall time from a tick's sensing to its last command, s
         liveness.start(time.monotonic())
         for tick in range(scenario.ticks):
             for request in live.due(tick):
@@ -284,13 +286,15 @@ def run_world(
             for i, payload in sent.items():
                 send_sense[i](payload)
             heartbeat.mark()  # every agent still in the run was just sent its sensing
-            now = time.monotonic()
+            now = now_sent = time.monotonic()
             for i in sent:
                 liveness.expect(i, now)
             silent_until = time.monotonic() + silence_timeout_s
             waiting = waiting_for(tick)
             repeat = Backoff(repeat_s)
-            repeat.sent(time.monotonic())  # by the clock: traffic must not defer it
+            # by the clock (traffic must not defer it), and no sooner than twice the usual
+            # wait: a repeat the agents are merely slow to answer costs each of them CPU
+            repeat.restart(time.monotonic(), max(repeat_s, 2.0 * typical_wait))
             while waiting:
                 now = time.monotonic()
                 if repeat.due(now):
@@ -321,6 +325,7 @@ def run_world(
                     silent_until = time.monotonic() + silence_timeout_s
                 elif kind is Kind.COMMAND:
                     repeated += 1  # agents repeat their last command while they wait
+            typical_wait += 0.1 * ((time.monotonic() - now_sent) - typical_wait)
             ordered = [still_command(i, tick, last_estimates[i]) if i in lost else commands[i - 1][tick]
                        for i in agent_ids]
             use = [None if i in lost else seq for i, seq in zip(agent_ids, command_inbox.at(tick))]
