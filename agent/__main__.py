@@ -102,7 +102,7 @@ def run_process(args) -> int:
                 if clock == "lockstep":
                     if args.body_config.kind != "sim":
                         raise ValueError("a robot body runs only under the realtime clock")
-                    report = run_agent(cfg, transport, faults=faults)
+                    report = run_agent(cfg, transport, faults=faults, repeats=not args.reliable_links)
                     lockstep_cpu = cpu_since(report.lockstep_cpu_start) if report.lockstep_cpu_start else None
                     summary = {"ticks": report.ticks, "repeated": report.repeated, "lost": report.lost}
                 else:

@@ -15,8 +15,8 @@ from zflock.agent.body import BAUD_RATES, BODIES, ROBOTS
 from zflock.agent.config import CLOCKS, BodyConfig, BodyConfigError, load_body_table, parse_body_table
 from zflock.agent.ros2.keys import FORMATS as ROS2_FORMATS
 from zflock.tools.cliargs import (
-    ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ZenohConfigOpt, check_agent_id,
-    check_positive, check_readable_file, check_serial, new_app,
+    ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ReliableLinksOpt, ZenohConfigOpt,
+    check_agent_id, check_positive, check_readable_file, check_serial, new_app,
 )
 
 agent_app = new_app()
@@ -65,6 +65,7 @@ def agent_command(
     faults: Annotated[Optional[str], typer.Option(
         "--faults", metavar="FILE", callback=check_readable_file, help="the run's fault plan TOML (with its seed)")] = None,
     best_effort: Annotated[bool, typer.Option("--best-effort", help="best-effort publishers (lossy UDP links)")] = False,
+    reliable_links: ReliableLinksOpt = False,
 ) -> int:
     """One agent: --config FILE (what zflock run starts), or --id I to fetch its share of the run
     from the world over Zenoh; runs the run and exits when it ends."""
@@ -95,7 +96,7 @@ def body_options(agent_id, body_config, **flags) -> BodyConfig:
 def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_s, body, body_config, ros2_format,
                   namespace, topic, domain_id, ros2_connect, serial, baud, robot, wheel_radius, axle_length,
                   max_wheel, connect, listen, mode, zenoh_config, no_gossip, parent_pid, faults,
-                  best_effort) -> SimpleNamespace:
+                  best_effort, reliable_links) -> SimpleNamespace:
     """The options of one agent process, checked (ArgError), as :func:`zflock.agent.__main__.run_process` takes them."""
     if (config is None) == (agent_id is None):
         raise ArgError("agent: give exactly one of --config FILE and --id I")
@@ -103,6 +104,8 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
                                topic=topic, domain_id=domain_id, connect=ros2_connect)
     if body_config.kind == "diffdrive" and serial is None:
         raise ArgError("--body diffdrive needs --serial DEVICE")
+    if reliable_links and best_effort:
+        raise ArgError("agent: --reliable-links and --best-effort exclude each other (best-effort publishers may lose messages)")
     if baud not in BAUD_RATES:
         raise ArgError(f"--baud {baud}: one of {', '.join(map(str, BAUD_RATES))}")
     return SimpleNamespace(
@@ -110,6 +113,7 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
         body=body_config.kind, body_config=body_config, serial=serial, baud=baud, robot=robot, wheel_radius=wheel_radius, axle_length=axle_length,
         max_wheel=max_wheel, connect=connect or [], listen=listen or None, mode=mode, zenoh_config=zenoh_config,
         gossip=not no_gossip, parent_pid=parent_pid, faults=faults, best_effort=best_effort,
+        reliable_links=reliable_links,
     )
 
 

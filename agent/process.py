@@ -19,13 +19,14 @@ import os
 import queue
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from zflock.agent.config import AgentConfig
 from zflock.agent.faults import FaultPlanError, Faults, apply_change
-from zflock.agent.heartbeat import GONE_AFTER_S, Heartbeat
+from zflock.agent.heartbeat import CHECK_EVERY_S, GONE_AFTER_S, Heartbeat
 from zflock.agent.inbox import (
     AgentInbox, Received, accept, frozen_beat, neighbour_arrays, sensing_for, still_command, without_lost,
 )
@@ -70,6 +71,7 @@ def run_agent(
     ready_timeout_s: float = 60.0,
     silence_timeout_s: float = 30.0,
     repeat_s: float = 0.02,
+    repeats: bool = True,
     faults: Faults | None = None,
     world_frozen_s: float = WORLD_FROZEN_S,
 ) -> AgentReport:
@@ -84,7 +86,9 @@ def run_agent(
     UDP) a lost lockstep message is repeated instead of waited for forever; receivers key
     messages by tick, so a repeat changes nothing. (Under a fault plan that delays
     estimates by D ticks a receiver may need an older one than these: combine such plans
-    with a lossless transport.)"""
+    with a lossless transport.) ``repeats=False`` repeats nothing: for a run whose every link
+    is reliable (TCP or TLS, reliable publishers, proven by the handshake before tick 0), where
+    nothing is lost and a repeat only costs its receivers CPU."""
     keys = Keys(cfg.run_id)
     codec = Codec(cfg.run_id, cfg.n_estimates)
     report = AgentReport(cfg.agent_id)
@@ -105,7 +109,8 @@ def run_agent(
 
     transport.subscribe(keys.fault_changes(), lambda key, payload: rare_input(CHANGE, key, payload))
     transport.watch_tokens(keys.alive_world(), lambda key, alive: rare_input(WORLD_TOKEN, key, alive))
-    liveness = PeerWatch([WORLD_ID], crash_after_s=GONE_AFTER_S, frozen_after_s=world_frozen_s)
+    liveness = PeerWatch([WORLD_ID], crash_after_s=GONE_AFTER_S, frozen_after_s=world_frozen_s,
+                         check_every_s=CHECK_EVERY_S)
 
     world_beat = codec.heartbeat(WORLD_ID)  # constant: compared, not decoded
 
@@ -120,7 +125,7 @@ def run_agent(
     with heartbeat:
         transport.declare_token(keys.alive_agent(me))
         return _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, send_command, faults,
-                         retry_s, ready_timeout_s, silence_timeout_s, repeat_s)
+                         retry_s, ready_timeout_s, silence_timeout_s, repeat_s if repeats else None)
 
 
 class _Inputs:
@@ -131,18 +136,23 @@ class _Inputs:
         self.channels, self.rare, self.alarm = channels, rare, alarm
         self._polled = list(channels.items())
         self._rare_waiting = lambda: not rare.empty()
+        self._taken: deque = deque()  # (source, key, payload) drained from the channels, in order
 
     def next(self, timeout, focus):
-        """``(source, key, payload)``: a rare input first, then any queued sample, else the
-        first to arrive on the channel of ``focus`` (the input the loop waits for) within
-        ``timeout()`` s (asked only then); None when nothing came (or the wait was cut short:
-        look again)."""
+        """``(source, key, payload)``: a rare input first, then any queued sample (every
+        channel is drained in one pass, so a tick's inputs cost one look at each channel, not
+        one per message), else the first to arrive on the channel of ``focus`` (the input the
+        loop waits for) within ``timeout()`` s (asked only then); None when nothing came (or
+        the wait was cut short: look again)."""
         if not self.rare.empty():
             return self.rare.get()
-        for source, channel in self._polled:
-            item = channel.try_recv()
-            if item is not None:
-                return source, *item
+        taken = self._taken
+        if not taken:
+            for source, channel in self._polled:
+                while (item := channel.try_recv()) is not None:
+                    taken.append((source, *item))
+        if taken:
+            return taken.popleft()
         item = self.alarm.receive(self.channels[focus], timeout(), self._rare_waiting)
         if item is not None:
             return focus, *item
@@ -237,21 +247,25 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
         return source, kind, tick, body
 
     last_sent: list[tuple] = []  # (publisher, payload): previous and newest estimate, newest command
-    # the next repeat of ``last_sent``: it starts again with each tick's messages
-    repeat = Backoff(repeat_s)
+    # the next repeat of ``last_sent`` (None: no repeats): it starts again with each tick's messages
+    repeat = None if repeat_s is None else Backoff(repeat_s)
 
     def receive_repeating(deadline: float, focus=SENSE):
-        """receive(focus), sending ``last_sent`` again when its repeat is due; raises _Silence at
+        """receive(focus), sending ``last_sent`` again when its repeat is due (if any); raises _Silence at
         ``deadline`` (monotonic s). The schedule is by the clock, not by silence: others'
         repeats must not keep an agent from repeating what they may be waiting for."""
         while True:
             now = time.monotonic()
-            if repeat.due(now):
-                for send, payload in last_sent:
-                    send(payload)
-                repeat.sent(now)
+            if repeat is None:
+                wait = deadline - now
+            else:
+                if repeat.due(now):
+                    for send, payload in last_sent:
+                        send(payload)
+                    repeat.sent(now)
+                wait = repeat.wait(now, deadline)
             try:
-                return receive(repeat.wait(now, deadline), focus)
+                return receive(wait, focus)
             except _Silence:
                 if time.monotonic() >= deadline:
                     raise
@@ -311,7 +325,8 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
     command = None
     last_sent[:] = [(send_estimate, codec.estimate(estimate))]
     send_estimate(last_sent[0][1])
-    repeat.restart(time.monotonic())
+    if repeat is not None:
+        repeat.restart(time.monotonic())
     sensings = {0: first}  # tick -> Sensing, from the one last used on
     tick = 0
     # A tick usually takes what the slowest process needs; a repeat sooner than twice that
@@ -347,7 +362,8 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
         now = time.monotonic()
         typical_tick += 0.1 * ((now - tick_started) - typical_tick)
         tick_started = now
-        repeat.restart(now, max(repeat_s, 2.0 * typical_tick))
+        if repeat is not None:
+            repeat.restart(now, max(repeat_s, 2.0 * typical_tick))
         report.ticks = tick + 1
         for j, seq in needed.items():
             oldest_useful[j] = seq

@@ -61,6 +61,7 @@ BAD = [
     (["agent", "--id", "1", "--connect", "nonsense"], 2),
     (["agent", "--id", "1", "--connect", "bluetooth/robot:1"], 2),
     (["agent"], 2),
+    (["agent", "--id", "1", "--reliable-links", "--best-effort"], 2),
     (["agent", "--id", "1", "--config", "{afile}"], 2),
     (["agent", "--id", "1", "--body", "diffdrive"], 2),
     (["agent", "--id", "1", "--body", "diffdrive", "--serial", "/dev/nonexistent"], 2),

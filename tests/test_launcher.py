@@ -49,6 +49,8 @@ def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):
     assert_same_series(tmp_path / "dist", tmp_path / "ref")
     m = json.loads((tmp_path / "dist" / "metrics.json").read_text())
     assert m["ticks"] == paper.ticks and m["status"] == "ok"
+    # linked by the launcher over loopback TCP only: nothing is lost, nothing repeated
+    assert m["lockstep_repeats"] is False and m["repeated_messages"] == 0
     roles = {p["role"] for p in m["processes"]}
     assert roles == {"launcher", "world", "zygote"} | {f"agent {i}" for i in range(1, 6)}
     assert len({p["pid"] for p in m["processes"]}) == 8  # the agents are forked, each its own process
@@ -60,7 +62,7 @@ def test_paper_run_equals_reference_bit_for_bit_and_is_local(paper, tmp_path):
         summary = json.loads((tmp_path / "dist" / "logs" / f"agent_{i}.out").read_text())
         wanted = {f"{prefix}/sense/{i}"} | {f"{prefix}/est/{j + 1}" for j in paper.neighbours(i - 1)}
         assert set(summary["keys_received"]) == wanted
-        assert summary["ticks"] == paper.ticks and summary["rejected"] == {}
+        assert summary["ticks"] == paper.ticks and summary["rejected"] == {} and summary["repeated"] == 0
     for name in ("scenario.toml", "run.json", "log.msgpack", "series.npz", "metrics.json"):
         assert (tmp_path / "dist" / name).stat().st_size > 0
 

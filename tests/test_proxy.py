@@ -241,6 +241,7 @@ def test_paper_flocking_with_an_agent_behind_a_lossy_udp_proxy(paper, tmp_path):
     scenario = shortened(paper, 1.5)
     result, stats = run_with_agent_5_behind_udp_proxy(scenario, tmp_path, 0.10, 5, tmp_path / "dist")
     assert result.ok, result.failure
+    assert result.metrics["lockstep_repeats"] is True  # a lossy link in the run: lost messages are repeated
     run_reference(scenario, tmp_path / "ref")
     assert (tmp_path / "dist" / "series.npz").read_bytes() == (tmp_path / "ref" / "series.npz").read_bytes()
     assert stats["up"]["mean_delay_s"] == pytest.approx(0.002, abs=0.001)

@@ -173,6 +173,9 @@ ZenohConfigOpt = Annotated[Optional[str], typer.Option(
     "--zenoh-config", metavar="FILE", callback=check_readable_file, help="Zenoh json5 config file to start from")]
 NoGossipOpt = Annotated[bool, typer.Option(
     "--no-gossip", help="link only to the --connect endpoints and to who connects (no gossip scouting)")]
+ReliableLinksOpt = Annotated[bool, typer.Option(
+    "--reliable-links", help="lockstep: every link of the run is TCP or TLS with reliable publishers "
+                             "(as zflock run links it): repeat nothing while waiting")]
 PeerClientModeOpt = Annotated[Optional[Literal["peer", "client"]], typer.Option(
     "--mode", help="Zenoh mode (default: the config file's, else peer)")]
 ParentPidOpt = Annotated[Optional[int], typer.Option("--parent-pid", metavar="PID", help="exit when this process dies")]

@@ -199,7 +199,9 @@ def launch_run(
     agent listens on a port of its own and connects to the world and to its neighbours
     j < i (:func:`world.serve.graph_links`), gossip is off in every process, and
     ``connect.json`` lists every agent's endpoint (``agents``); with it, the processes
-    form Zenoh's full peer mesh.
+    form Zenoh's full peer mesh. A lockstep run linked along its graph, without
+    ``world_listen``, has only reliable links: its world and agents get ``--reliable-links``
+    and repeat nothing while they wait.
     ``python`` runs the world and the zygote that forks the agents; with ``fork_agents``
     False, each agent is a ``python -m zflock.agent`` of its own instead (e.g. under a profiler).
     """
@@ -237,6 +239,9 @@ def launch_run(
         plan_path.write_text(plan_to_toml(scenario.faults.with_seed(scenario.seed)))
         fault_args = ["--faults", str(plan_path)]
     links_args = ["--agent-links", str(out / "connect.json"), *gossip_args] if graph_only else []
+    # every link is then loopback TCP from reliable publishers, proven before tick 0: nothing is
+    # lost, so lockstep repeats nothing (a UDP listener or a client behind a proxy may lose)
+    reliable_args = ["--reliable-links"] if graph_only and not world_listen and scenario.clock == "lockstep" else []
     claim = PortClaim()  # released once the run goes: its processes have bound their ports by then
     try:
         port = port or free_port()
@@ -253,7 +258,7 @@ def launch_run(
             "world",
             ["-m", "zflock.world", "--scenario", scenario_source, "--seed", str(scenario.seed), "--out", str(out),
              "--run-id", run_id, "--listen", world_ep, *[a for ep in world_listen for a in ("--listen", ep)],
-             "--clock", scenario.clock, *fault_args, *links_args] + (["--tracker"] if tracker else [])
+             "--clock", scenario.clock, *fault_args, *links_args, *reliable_args] + (["--tracker"] if tracker else [])
             + (["--ros2-poses", ros2_poses] if tracker and ros2_poses else []),
         )
         # started while the world starts; it serves the run until the end, like a router
@@ -284,7 +289,8 @@ def launch_run(
                 zargs = [*link_args(links[i]), *gossip_args]
             else:
                 zargs = ["--connect", world_ep, "--listen", "tcp/127.0.0.1:0"]
-            spawn(f"agent {i}", ["-m", "zflock.agent", "--config", str(cfg_path), *zargs, *fault_args, *clock_args])
+            spawn(f"agent {i}", ["-m", "zflock.agent", "--config", str(cfg_path), *zargs, *fault_args, *clock_args,
+                                 *reliable_args])
         status_conf = zenoh_config("peer", listen=[], connect=[world_ep], gossip=not graph_only)
         with zenoh.open(status_conf) as session, ZenohTransport(session) as tr:
             codec = Codec(run_id, scenario.n_estimates)

@@ -85,7 +85,7 @@ def run_process(args) -> int:
             print(f"world: run {run_id} ({scenario.clock}), {scenario.n} agents, folder {folder}", flush=True)
             status = serve_process_status(session, run_id, "world", scenario.clock)
             metrics = serve_world(scenario, session, run_id, folder, tracker_key=args.tracker, links=links,
-                                  pose_map=pose_map)
+                                  pose_map=pose_map, repeats=not args.reliable_links)
             status.undeclare()
     except RunFolderError as exc:  # taken between the check and the claim
         print(f"error: {exc}", file=sys.stderr)

@@ -15,8 +15,8 @@ from zflock.agent.config import CLOCKS
 from zflock.agent.transport import CLIENT_CONNECT_S
 from zflock.agent.wire import POSE_FEED_KEY
 from zflock.tools.cliargs import (
-    ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ZenohConfigOpt, check_positive,
-    check_readable_file, check_seed, new_app,
+    ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ReliableLinksOpt, ZenohConfigOpt,
+    check_positive, check_readable_file, check_seed, new_app,
 )
 
 world_app = new_app()
@@ -60,6 +60,7 @@ def world_command(
     ros2_poses: Annotated[Optional[str], typer.Option(
         "--ros2-poses", metavar="TOPICS_TOML", callback=check_readable_file,
         help="tracker mode: also poses from ROS 2 PoseStamped topics mapped to agents in this file (zflock[ros2])")] = None,
+    reliable_links: ReliableLinksOpt = False,
 ) -> int:
     """The world of a run: integrates the robots, serves the agents their plans, records the run."""
     if (source is None) == (scenario is None):
@@ -70,7 +71,7 @@ def world_command(
         scenario=source or scenario, seed=seed, faults=faults, out=out, overwrite=overwrite, run_id=run_id,
         listen=listen or [], connect=connect or None, mode=mode, zenoh_config=zenoh_config, gossip=not no_gossip,
         clock=clock, tracker=tracker_key if tracker else None, parent_pid=parent_pid, wait=wait, agent_links=agent_links,
-        ros2_poses=ros2_poses,
+        ros2_poses=ros2_poses, reliable_links=reliable_links,
     ))
 
 

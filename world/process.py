@@ -67,6 +67,7 @@ def run_world(
     status_every_s: float = 0.25,
     departure_timeout_s: float = 10.0,
     repeat_s: float = 0.02,
+    repeats: bool = True,
 ) -> dict:
     """Run the world of ``scenario``; returns the metrics (also written to ``out``).
 
@@ -74,7 +75,10 @@ def run_world(
     usual wait for a tick's commands, if longer) after sending it to the agents it has not
     heard (then at doubling intervals up to
     ``RETRY_CAP_S`` (agent.readiness), as the PROBE of the handshake), and it repeats STOP until the agents have left: over a lossy
-    link a lost message is repeated, not waited for forever (receivers key by tick)."""
+    link a lost message is repeated, not waited for forever (receivers key by tick).
+    ``repeats=False`` sends a tick's sensing once: for a run whose every link is reliable
+    (TCP or TLS, reliable publishers, proven by the handshake before tick 0), where a repeat
+    only costs the agents CPU. (The handshake, fault changes and STOP are sent again either way.)"""
     keys = Keys(run_id)
     codec = Codec(run_id, scenario.n_estimates)
     n = scenario.n
@@ -291,13 +295,14 @@ def run_world(
                 liveness.expect(i, now)
             silent_until = time.monotonic() + silence_timeout_s
             waiting = waiting_for(tick)
-            repeat = Backoff(repeat_s)
-            # by the clock (traffic must not defer it), and no sooner than twice the usual
-            # wait: a repeat the agents are merely slow to answer costs each of them CPU
-            repeat.restart(time.monotonic(), max(repeat_s, 2.0 * typical_wait))
+            repeat = Backoff(repeat_s) if repeats else None
+            if repeat is not None:
+                # by the clock (traffic must not defer it), and no sooner than twice the usual
+                # wait: a repeat the agents are merely slow to answer costs each of them CPU
+                repeat.restart(time.monotonic(), max(repeat_s, 2.0 * typical_wait))
             while waiting:
                 now = time.monotonic()
-                if repeat.due(now):
+                if repeat is not None and repeat.due(now):
                     for i in agent_ids:
                         if tick not in commands[i - 1] and i not in lost:
                             for payload in announcements:
@@ -305,7 +310,7 @@ def run_world(
                             send_sense[i](sent[i])
                     repeat.sent(now)
                 try:
-                    msg = receive(repeat.wait(now, silent_until))
+                    msg = receive(silent_until - now if repeat is None else repeat.wait(now, silent_until))
                 except _Lost as exc:
                     go_on_without(exc.events, tick)
                     waiting = waiting_for(tick)
@@ -368,6 +373,7 @@ def run_world(
         "ready_at_unix_s": ready_at,
         "loop_cpu_s": loop_cpu,
         "repeated_messages": repeated,
+        "lockstep_repeats": repeats,  # False: the run's links were reliable, nothing was repeated
         "on_agent_loss": scenario.liveness.on_agent_loss,
         "lost_agents": losses,
     }

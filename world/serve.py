@@ -69,20 +69,21 @@ def serve_configs(session: zenoh.Session, scenario: Scenario, run_id: str, links
 
 def serve_world(
     scenario: Scenario, session: zenoh.Session, run_id: str, out: Path | None, *, tracker_key: str | None = None,
-    links: dict | None = None, pose_map=None,
+    links: dict | None = None, pose_map=None, repeats: bool = True,
 ) -> dict:
     """Serve the agents' configs and run the world of ``scenario`` on ``session``.
 
     ``tracker_key`` runs the realtime world in tracker mode, poses from that pose feed.
     ``pose_map`` (world.ros2_poses.PoseMap) adds ROS 2 PoseStamped topics to the tracker's input.
     ``links`` (see :func:`graph_links`) are served to the agents with their plans.
+    ``repeats=False``: the run's links are reliable, lockstep repeats nothing (:func:`run_world`).
     Returns the metrics; raises WorldError when the run fails.
     """
     queryables = serve_configs(session, scenario, run_id, links)
     try:
         with ZenohTransport(session) as transport:
             if scenario.clock == "lockstep":
-                return run_world(scenario, transport, run_id, out)
+                return run_world(scenario, transport, run_id, out, repeats=repeats)
             tracker = None if tracker_key is None else PoseTracker(transport, tracker_key, scenario.n)
             if pose_map is not None:
                 from zflock.world.ros2_poses import Ros2PoseInput
