@@ -17,10 +17,11 @@ Faults. What each process uses at each tick (the tick of its held sensing, of ea
 neighbour's held estimate, whether that estimate is fresh enough for the observer sum,
 whether the agent is frozen, the tick of the command the world applies) does not depend on
 the motion: it is a function of (seed, link, channel, sequence) and the plan. It is worked
-out before the run by the very receivers the per-agent reference uses
-(:class:`agent.inbox.AgentInbox`, :class:`agent.inbox.CommandInbox` over
-:class:`agent.faults.Faults`) into a :class:`Schedule`, and the batch then gathers the held
-messages from ring buffers of past ticks. Sensing noise is drawn from the world's own
+out before the run into a :class:`Schedule` from the fates of every link and tick decided at
+once as arrays (:func:`agent.faults.fate_tables.fate_table`, the same decisions as the
+per-agent reference's :class:`agent.faults.LockstepLink`), held as its receivers
+(:class:`agent.inbox.AgentInbox`, :class:`agent.inbox.CommandInbox`) hold them, and the
+batch then gathers the held messages from ring buffers of past ticks. Sensing noise is drawn from the world's own
 generator in the world's order (agent by agent: ranges, bearings, headings).
 
 Not modelled (refused with :class:`BatchError`, one line): the replay of lost agents and
@@ -36,8 +37,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from zflock.agent.faults import Faults, fault_ledger, run_links
-from zflock.agent.inbox import AgentInbox, CommandInbox
+from zflock.agent.faults import WORLD, Faults, fault_ledger, run_links
+from zflock.agent.faults.fate_tables import fate_table, frozen_table
 from zflock.world.kinematics import clamp_inputs, unicycle_step, wrap_angles
 from zflock.world.model import WorldModel
 from zflock.world.record import Recorder, write_results
@@ -124,38 +125,35 @@ class Schedule:
 
 
 def run_schedule(scenario: Scenario, top: Topology | None = None) -> Schedule:
-    """The :class:`Schedule` of ``scenario`` (its fault plan with its seed), decided tick by
-    tick by the receivers of the per-agent reference."""
+    """The :class:`Schedule` of ``scenario`` (its fault plan with its seed): the fates of all
+    its links and ticks at once (:func:`agent.faults.fate_tables.fate_table`), held as the
+    receivers of the per-agent reference hold them (:class:`agent.inbox.AgentInbox`,
+    :class:`agent.inbox.CommandInbox`)."""
     top = top or topology(scenario)
-    t, (n, m) = scenario.ticks, top.nbr.shape
+    t, (n, m), nbr = scenario.ticks, top.nbr.shape, top.nbr
     faults = Faults(scenario.faults, scenario.dt, scenario.seed)
     ticks = np.arange(t)
     if not faults.active:  # everything on time: the messages of this tick
         est = np.where(top.mask[None], ticks[:, None, None], -1)
         return Schedule(np.repeat(ticks[:, None], n, 1), est, np.broadcast_to(top.mask, (t, n, m)).copy(),
                         np.zeros((t, n), dtype=bool), np.repeat(ticks[:, None], n, 1), None)
-    configs = [scenario.agent_config(i + 1, "batched") for i in range(n)]
-    inboxes = [AgentInbox(c, faults) for c in configs]
-    commands = CommandInbox(n, faults)
-    pad = [-1] * m
-    sense, est, observed, frozen, cmd = [], [], [], [], []  # per tick, per agent: lists, arrays at the end
-    for tick in range(t):
-        for inbox in inboxes:
-            use = inbox.at(tick)
-            seqs = [-1 if x is None else x for x in use.estimates]
-            sense.append(use.sense)
-            est.append(seqs + pad[len(seqs):])
-            fresh = [True] * len(seqs) if use.observed is None else use.observed.tolist()
-            observed.append(fresh + pad[len(seqs):])
-            frozen.append(use.frozen)
-        cmd.append([-1 if x is None else x for x in commands.at(tick)])
-    sense = np.array(sense).reshape(t, n)
-    est = np.array(est).reshape(t, n, m)
-    observed = (np.array(observed).reshape(t, n, m) == 1) & top.mask[None]
-    frozen = np.array(frozen).reshape(t, n)
-    cmd = np.array(cmd)
-    ledger = fault_ledger(faults, run_links(scenario.n, scenario.edges), t)
-    return Schedule(sense, est, observed, frozen, cmd, ledger)
+    links = run_links(n, scenario.edges)
+    table = fate_table(faults, links, t)
+    held = table.held().T  # (T, L): the newest message of each link delivered by each tick
+    row = {link: k for k, link in enumerate(links)}
+    agents = range(1, n + 1)
+    est_rows = np.array([[row["est", int(j) + 1, i] if real else 0 for j, real in zip(nbr[i - 1], top.mask[i - 1])]
+                         for i in agents])
+    est = np.where(top.mask[None], held[:, est_rows], -1)
+    fresh = (est >= 0) & top.mask[None]
+    plan = faults.epochs.first
+    max_age = plan.max_age_ticks(scenario.dt)
+    if max_age is not None:
+        fresh &= ticks[:, None, None] - est <= max_age
+    frozen = frozen_table(plan, np.arange(1, n + 1), ticks * scenario.dt).T
+    sense = held[:, [row["sense", WORLD, i] for i in agents]]
+    cmd = held[:, [row["cmd", i, WORLD] for i in agents]]
+    return Schedule(sense, est, fresh, frozen, cmd, fault_ledger(faults, links, t, table))
 
 
 def batch_key(scenario: Scenario) -> str:

@@ -21,7 +21,7 @@ from zflock.agent.faults.plan import CHANNEL_CODE, FaultPlan, LinkConfig
 BLOCK = 256  # draws generated per generator call
 
 # Independent random streams of one link.
-_LOSS, _LOSS2, _DELAY, _DUP, _DUP_DELAY = range(1, 6)
+LOSS, LOSS2, DELAY, DUP, DUP_DELAY = STREAMS = range(1, 6)
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,14 @@ class Fate:
 ON_TIME = Fate((0.0,))
 
 
+def block_draws(key: tuple[int, ...], block: int) -> np.ndarray:
+    """Draws ``block * BLOCK`` to ``(block + 1) * BLOCK - 1`` of the stream ``key`` =
+    (seed, channel code, src, dst, stream): (BLOCK,) uniform in [0, 1)."""
+    gen = np.random.Philox(np.random.SeedSequence([*key, block]))
+    # 53 high bits -> a double in [0, 1), independent of numpy's Generator methods
+    return (gen.random_raw(BLOCK) >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
 class _Draws:
     """Uniform draws in [0, 1) of one (seed, channel, src, dst, stream), by sequence number."""
 
@@ -52,10 +60,7 @@ class _Draws:
         block, offset = divmod(seq, BLOCK)
         values = self._blocks.get(block)
         if values is None:
-            gen = np.random.Philox(np.random.SeedSequence([*self.key, block]))
-            # 53 high bits -> a double in [0, 1), independent of numpy's Generator methods
-            values = (gen.random_raw(BLOCK) >> np.uint64(11)).astype(np.float64) * 2.0**-53
-            self._blocks[block] = values
+            values = self._blocks[block] = block_draws(self.key, block)
             if len(self._blocks) > 64:  # a long realtime link: forget the oldest blocks
                 del self._blocks[min(self._blocks)]
         return float(values[offset])
@@ -73,7 +78,7 @@ class LinkFates:
     def __init__(self, seed: int, channel: str, src: int, dst: int):
         self.channel, self.src, self.dst = channel, src, dst
         key = (int(seed), CHANNEL_CODE[channel], int(src), int(dst))
-        self._u = {s: _Draws((*key, s)) for s in (_LOSS, _LOSS2, _DELAY, _DUP, _DUP_DELAY)}
+        self._u = {s: _Draws((*key, s)) for s in STREAMS}
         self._loss_rule = -1
         self._loss_state = None
         self._key = key
@@ -103,14 +108,14 @@ class LinkFates:
         if cfg.loss is not None:
             if cfg.loss_rule != self._loss_rule:
                 self._loss_rule, self._loss_state = cfg.loss_rule, cfg.loss.initial()
-            lost, self._loss_state = cfg.loss.step(self._loss_state, self._u[_LOSS](seq), self._u[_LOSS2](seq), seq, t)
+            lost, self._loss_state = cfg.loss.step(self._loss_state, self._u[LOSS](seq), self._u[LOSS2](seq), seq, t)
         cause = plan.blocked(self.channel, self.src, self.dst, t, t if t_sent is None else t_sent) or (
             "loss" if lost else ""
         )
         if cause:
             self._resolved.append((seq, Fate((), cause)))
             return
-        copies = 2 if cfg.duplicate is not None and self._u[_DUP](seq) < cfg.duplicate.at(t) else 1
+        copies = 2 if cfg.duplicate is not None and self._u[DUP](seq) < cfg.duplicate.at(t) else 1
         if cfg.rate is None and not self._waiting:
             # no queue: the copies leave at once, in order
             delays = tuple(self._arrival(seq, copy, t, t, cfg) - t for copy in range(copies))
@@ -167,7 +172,7 @@ class LinkFates:
         """When a copy that left the queue at ``t_out`` reaches the receiver."""
         arrival = t_out
         if cfg.delay is not None:
-            arrival += cfg.delay.seconds(self._u[_DELAY if copy == 0 else _DUP_DELAY](seq), t_in)
+            arrival += cfg.delay.seconds(self._u[DELAY if copy == 0 else DUP_DELAY](seq), t_in)
         if cfg.order == "fifo" and arrival < self._last_arrival:
             arrival = self._last_arrival
         elif arrival > self._last_arrival:

@@ -14,7 +14,8 @@ from collections import Counter, deque
 import numpy as np
 
 from zflock.agent.faults.epochs import Epochs
-from zflock.agent.faults.lockstep import Faults, HoldLast
+from zflock.agent.faults.fate_tables import CAUSES, FateTable, fate_table
+from zflock.agent.faults.lockstep import Faults
 from zflock.agent.faults.plan import WORLD
 
 AGE_BINS = 20  # ledger: ages of held messages are counted one by one up to this many ticks
@@ -62,48 +63,48 @@ def run_links(n: int, edges: np.ndarray) -> list[tuple[str, int, int]]:
     return out
 
 
-def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int) -> dict:
+def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int,
+                 table: FateTable | None = None) -> dict:
     """What the plan did to every message of ticks 0..ticks-1, per link and channel.
 
     Per link: ``sent``; ``delivered``; ``dropped`` by cause; ``duplicated`` (a second copy
     was made); ``delay_ticks`` histogram of the first delivered copy's lateness and its
     ``mean_delay_ticks`` / ``mean_delay_s``; ``loss_rate``; and ``age_ticks``, the histogram
     of the age of what the receiver held at each tick (``never`` before its first delivery),
-    with its ``max_age_ticks``.
+    with its ``max_age_ticks``. ``table`` is :func:`fate_table` of these links and ticks,
+    when the caller has it already.
     """
+    table = table or fate_table(faults, links, ticks)
+    due, held = table.due(), table.held()
+    seq = np.arange(ticks)
     rows = []
-    for channel, src, dst in links:
-        link = faults.link(channel, src, dst)
-        fresh = HoldLast(link)
-        dropped: dict[str, int] = {}
-        delays: dict[int, int] = {}
-        ages: dict[int, int] = {}
-        duplicated = never = 0
-        for seq in range(ticks):
-            fate = link.fate(seq)
-            duplicated += fate.copies > 1
-            if fate.delivered:
-                late = min(link.due(seq)) - seq
-                delays[late] = delays.get(late, 0) + 1
-            else:
-                dropped[fate.cause] = dropped.get(fate.cause, 0) + 1
-            newest = fresh.at(seq)
-            if newest is None:
-                never += 1
-            else:
-                ages[seq - newest] = ages.get(seq - newest, 0) + 1
-        delivered = sum(delays.values())
-        mean = sum(k * v for k, v in delays.items()) / delivered if delivered else None
+    for row, (channel, src, dst) in enumerate(links):
+        cause = table.cause[row]
+        delivered_at = due[row][cause == 0]
+        late = np.where(delivered_at >= 0, delivered_at, np.iinfo(np.int64).max).min(axis=1) - seq[cause == 0]
+        codes, first = np.unique(cause[cause > 0], return_index=True)
+        counts = np.bincount(cause, minlength=len(CAUSES) + 1)
+        dropped = {CAUSES[codes[k] - 1]: int(counts[codes[k]]) for k in np.argsort(first)}
+        delays = _counts(late)
+        newest = held[row]
+        ages = _counts(seq[newest >= 0] - newest[newest >= 0])
+        delivered = len(late)
+        mean = int(late.sum()) / delivered if delivered else None
         rows.append({
             "channel": channel, "from": src, "to": dst, "sent": ticks, "delivered": delivered,
-            "dropped": dropped, "duplicated": duplicated,
+            "dropped": dropped, "duplicated": int((table.copies[row] > 1).sum()),
             "delay_ticks": {str(k): delays[k] for k in sorted(delays)},
             "mean_delay_ticks": mean, "mean_delay_s": None if mean is None else mean * faults.dt,
             "loss_rate": 1.0 - delivered / ticks if ticks else 0.0,
-            "age_ticks": _histogram(ages, never),
+            "age_ticks": _histogram(ages, int((newest < 0).sum())),
             "max_age_ticks": max(ages, default=None),
         })
     return ledger_section(faults.seed, faults.dt, faults.epochs, faults.epochs.ledger_changes(), rows)
+
+
+def _counts(values: np.ndarray) -> dict[int, int]:
+    keys, counts = np.unique(values, return_counts=True)
+    return dict(zip(keys.tolist(), counts.tolist()))
 
 
 def _histogram(counts: dict[int, int], never: int) -> dict[str, int]:

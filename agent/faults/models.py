@@ -4,12 +4,20 @@ A :class:`Ramp` is a number that may change along the run (simulated or run seco
 models decide whether one message is lost from two uniform draws, its sequence number and
 its time; models with memory (Gilbert-Elliott, netem's 4-state chain) carry a state the
 caller threads through. Delay models turn one uniform draw into a delay in seconds.
+
+Every model also has an array form for many messages at once (:meth:`Ramp.values`, the loss
+models' ``tables``, the delay models' ``seconds_many``), used by
+:mod:`agent.faults.fate_tables`; it computes the same floats by the same operations.
+A loss model's ``tables`` gives, per message and per state the message may meet (states
+coded 0..STATES-1, 0 the initial one), the next state and whether the message is lost.
 """
 
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -32,6 +40,19 @@ class Ramp:
                 return v0 + (v1 - v0) * (t - t0) / (t1 - t0)
         return pts[-1][1]
 
+    def values(self, t: np.ndarray) -> np.ndarray:
+        """:meth:`at` of every time of ``t`` (s), by the same operations."""
+        pts = self.points
+        t = np.asarray(t, dtype=float)
+        out = np.full(t.shape, pts[-1][1])
+        done = t <= pts[0][0]
+        out[done] = pts[0][1]
+        for (t0, v0), (t1, v1) in zip(pts, pts[1:]):
+            here = ~done & (t < t1)
+            out[here] = v0 + (v1 - v0) * (t[here] - t0) / (t1 - t0)
+            done |= here
+        return out
+
     @property
     def peak(self) -> float:
         return max(v for _, v in self.points)
@@ -52,6 +73,12 @@ class Bernoulli:
 
     def step(self, state, u1: float, u2: float, seq: int, t: float):
         return u1 < self.p.at(t), state
+
+    STATES = 1
+
+    def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        lost = u1 < self.p.values(t)
+        return np.zeros((len(t), 1), dtype=np.int8), lost[:, None]
 
 
 @dataclass(frozen=True)
@@ -74,6 +101,14 @@ class GilbertElliott:
             return lost, "bad" if u1 < self.p.at(t) else "good"
         lost = u2 < self.one_minus_h.at(t)
         return lost, "good" if u1 < self.r.at(t) else "bad"
+
+    STATES = 2  # 0 good, 1 bad
+
+    def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        good_next = np.where(u1 < self.p.values(t), 1, 0)
+        bad_next = np.where(u1 < self.r.values(t), 0, 1)
+        lost = np.stack([u2 < self.one_minus_k.values(t), u2 < self.one_minus_h.values(t)], axis=1)
+        return np.stack([good_next, bad_next], axis=1).astype(np.int8), lost
 
 
 @dataclass(frozen=True)
@@ -110,6 +145,23 @@ class FourState:
             return True, 3
         return False, 1
 
+    STATES = 4  # state k + 1 of the chain
+
+    def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        p13, p14, p23, p31, p32 = (r.values(t) for r in (self.p13, self.p14, self.p23, self.p31, self.p32))
+        n = len(t)
+        nxt = np.zeros((n, 4), dtype=np.int8)
+        lost = np.zeros((n, 4), dtype=bool)
+        isolated, burst = u1 < p14, u1 < p14 + p13
+        nxt[:, 0] = np.where(isolated, 3, np.where(burst, 2, 0))
+        lost[:, 0] = burst | isolated
+        enter = u1 < p23
+        nxt[:, 1], lost[:, 1] = np.where(enter, 2, 1), enter
+        to_2, to_1 = u1 < p32, u1 < p32 + p31
+        nxt[:, 2] = np.where(to_2, 1, np.where(to_1, 0, 2))
+        lost[:, 2] = ~(to_2 | to_1)
+        return nxt, lost
+
 
 @dataclass(frozen=True)
 class Pattern:
@@ -127,6 +179,14 @@ class Pattern:
         lost = (self.every > 0 and seq % self.every == self.offset) or any(a <= t < b for a, b in self.windows)
         return lost, state
 
+    STATES = 1
+
+    def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        lost = (seq % self.every == self.offset) if self.every > 0 else np.zeros(len(t), dtype=bool)
+        for a, b in self.windows:
+            lost = lost | ((a <= t) & (t < b))
+        return np.zeros((len(t), 1), dtype=np.int8), lost[:, None]
+
 
 # --------------------------------------------------------------------------------------
 # Delay models: seconds(u, t) -> delay in s (>= 0)
@@ -139,6 +199,9 @@ class Constant:
     def seconds(self, u: float, t: float) -> float:
         return max(0.0, self.value.at(t))
 
+    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.maximum(0.0, self.value.values(t))
+
 
 @dataclass(frozen=True)
 class Uniform:
@@ -150,6 +213,16 @@ class Uniform:
     def seconds(self, u: float, t: float) -> float:
         lo, hi = self.low.at(t), self.high.at(t)
         return max(0.0, lo + u * (hi - lo))
+
+    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        lo, hi = self.low.values(t), self.high.values(t)
+        return np.maximum(0.0, lo + u * (hi - lo))
+
+
+def _each(seconds, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The scalar model message by message: its quantile and power come from Python's libm,
+    whose last bit numpy's vector functions need not reproduce."""
+    return np.array([seconds(a, b) for a, b in zip(u.tolist(), t.tolist())], dtype=float)
 
 
 @functools.cache
@@ -179,6 +252,9 @@ class TruncatedNormal:
         q = min(max(a + u * (b - a), 1e-15), 1.0 - 1e-15)
         return max(0.0, min(max(mu + sd * normal.inv_cdf(q), lo), hi))
 
+    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return _each(self.seconds, u, t)
+
 
 @dataclass(frozen=True)
 class BoundedPareto:
@@ -192,6 +268,9 @@ class BoundedPareto:
         k, lo, hi = self.shape.at(t), self.low.at(t), self.high.at(t)
         return lo / (1.0 - u * (1.0 - (lo / hi) ** k)) ** (1.0 / k)
 
+    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return _each(self.seconds, u, t)
+
 
 @dataclass(frozen=True)
 class Empirical:
@@ -202,6 +281,10 @@ class Empirical:
 
     def seconds(self, u: float, t: float) -> float:
         return self.samples[min(int(u * len(self.samples)), len(self.samples) - 1)]
+
+    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        n = len(self.samples)
+        return np.asarray(self.samples, dtype=float)[np.minimum((u * n).astype(np.int64), n - 1)]
 
 
 @dataclass(frozen=True)
