@@ -112,7 +112,7 @@ def test_the_table_decides_every_message_as_the_scalar_fates_do(data, seed):
     plan = parse_fault_table(data, "random plan", N)
     table = fate_table(Faults(plan, DT, seed), LINKS, TICKS)
     scalar = Faults(plan, DT, seed)
-    due, held = table.due(), table.held()
+    due, held = table.due, table.held
     for row, link in enumerate(LINKS):
         scalar_link = scalar.link(*link)
         hold = HoldLast(scalar_link)
@@ -134,13 +134,13 @@ def test_a_plan_with_a_live_change_is_decided_by_its_links():
     assert {fate_of(table, est, s)[1] for s in range(100)} == {"", "loss"}
     # after the change: nothing lost, everything 3 ticks late
     assert all(fate_of(table, est, s)[1] == "" for s in range(100, 200))
-    np.testing.assert_array_equal(table.due()[est, 100:, 0], np.arange(103, 203))
+    np.testing.assert_array_equal(table.due[est, 100:, 0], np.arange(103, 203))
 
 
 def test_no_plan_is_every_message_on_time():
     table = fate_table(Faults(None, DT, 1), LINKS, 5)
     assert all(fate_of(table, r, s) == ((0.0,), "", 1) for r in range(len(LINKS)) for s in range(5))
-    np.testing.assert_array_equal(table.held(), np.tile(np.arange(5), (len(LINKS), 1)))
+    np.testing.assert_array_equal(table.held, np.tile(np.arange(5), (len(LINKS), 1)))
 
 
 def test_frozen_table_follows_the_freeze_windows():

@@ -18,6 +18,7 @@ run with live changes are decided by :class:`LockstepLink` itself, message by me
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,21 +54,25 @@ class FateTable:
     copies: np.ndarray
     dt: float
 
+    @functools.cached_property
     def due(self) -> np.ndarray:
         """(L, T, 2) int: the tick each copy is delivered at (:meth:`LockstepLink.due`); -1: no copy."""
+        present = ~np.isnan(self.delays)
+        late = np.ceil(np.where(present, self.delays, 0.0) / self.dt - TICK_EPS)
         seq = np.arange(self.delays.shape[1])[None, :, None]
-        with np.errstate(invalid="ignore"):
-            late = np.maximum(0.0, np.ceil(self.delays / self.dt - TICK_EPS))
-        return np.where(np.isnan(self.delays), -1, seq + np.nan_to_num(late).astype(np.int64))
+        return np.where(present, seq + np.maximum(late, 0.0).astype(np.int64), -1)
 
+    @functools.cached_property
     def held(self) -> np.ndarray:
         """(L, T) int: the newest message delivered by each tick (:class:`HoldLast`); -1: none yet."""
-        due = self.due()
         n_links, ticks = self.cause.shape
-        newest = np.full((n_links, ticks), -1)
-        row, seq, copy = np.nonzero((due >= 0) & (due < ticks))
-        np.maximum.at(newest, (row, due[row, seq, copy]), seq)
-        return np.maximum.accumulate(newest, axis=1)
+        # the newest message delivered by tick k is the last one whose suffix minimum of
+        # first deliveries is <= k (those minima do not decrease along the messages)
+        first = np.where(self.due >= 0, self.due, 2 * ticks).min(axis=2)
+        suffix = np.minimum.accumulate(first[:, ::-1], axis=1)[:, ::-1]
+        offset = 3 * ticks * np.arange(n_links)[:, None]  # rows one after another in one sorted array
+        found = np.searchsorted((suffix + offset).ravel(), (np.arange(ticks)[None] + offset).ravel(), side="right")
+        return found.reshape(n_links, ticks) - np.arange(n_links)[:, None] * ticks - 1
 
 
 def fate_table(faults: Faults, links: list[tuple[str, int, int]], ticks: int) -> FateTable:
@@ -181,8 +186,8 @@ def _decide(table: FateTable, plan: FaultPlan, seed: int) -> list[int]:
         for copy, stream in ((0, DELAY), (1, DUP_DELAY)):
             here = sent & (delay_rule == r) & (copies > copy)
             if here.any():
-                u = draws(stream, here.any(axis=1))
-                arrival[..., copy][here] = t_in[here] + model.seconds_many(u[here], t_in[here])
+                u = draws(stream, here.any(axis=1))[here] if model.DRAWS else None
+                arrival[..., copy][here] = t_in[here] + model.seconds_many(u, t_in[here])
     order_rule = rule_of["order"]
     reorder = np.zeros((n_links, ticks), dtype=bool)
     for r in np.unique(order_rule[order_rule >= 0]):

@@ -75,7 +75,7 @@ def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int,
     when the caller has it already.
     """
     table = table or fate_table(faults, links, ticks)
-    due, held = table.due(), table.held()
+    due, held = table.due, table.held
     seq = np.arange(ticks)
     rows = []
     for row, (channel, src, dst) in enumerate(links):
@@ -103,8 +103,10 @@ def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int,
 
 
 def _counts(values: np.ndarray) -> dict[int, int]:
-    keys, counts = np.unique(values, return_counts=True)
-    return dict(zip(keys.tolist(), counts.tolist()))
+    """{value: count} of non-negative ints, ascending."""
+    counts = np.bincount(values)
+    keys = np.flatnonzero(counts)
+    return dict(zip(keys.tolist(), counts[keys].tolist()))
 
 
 def _histogram(counts: dict[int, int], never: int) -> dict[str, int]:

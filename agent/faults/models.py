@@ -189,7 +189,7 @@ class Pattern:
 
 
 # --------------------------------------------------------------------------------------
-# Delay models: seconds(u, t) -> delay in s (>= 0)
+# Delay models: seconds(u, t) -> delay in s (>= 0); DRAWS: whether u matters
 
 
 @dataclass(frozen=True)
@@ -199,7 +199,9 @@ class Constant:
     def seconds(self, u: float, t: float) -> float:
         return max(0.0, self.value.at(t))
 
-    def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+    DRAWS = False  # u is not used
+
+    def seconds_many(self, u: np.ndarray | None, t: np.ndarray) -> np.ndarray:
         return np.maximum(0.0, self.value.values(t))
 
 
@@ -209,6 +211,8 @@ class Uniform:
 
     low: Ramp
     high: Ramp
+
+    DRAWS = True
 
     def seconds(self, u: float, t: float) -> float:
         lo, hi = self.low.at(t), self.high.at(t)
@@ -243,6 +247,8 @@ class TruncatedNormal:
     low: Ramp
     high: Ramp
 
+    DRAWS = True
+
     def seconds(self, u: float, t: float) -> float:
         mu, sd, lo, hi = self.mean.at(t), self.std.at(t), self.low.at(t), self.high.at(t)
         if sd <= 0.0:
@@ -264,6 +270,8 @@ class BoundedPareto:
     low: Ramp
     high: Ramp
 
+    DRAWS = True
+
     def seconds(self, u: float, t: float) -> float:
         k, lo, hi = self.shape.at(t), self.low.at(t), self.high.at(t)
         return lo / (1.0 - u * (1.0 - (lo / hi) ** k)) ** (1.0 / k)
@@ -278,6 +286,8 @@ class Empirical:
 
     path: str
     samples: tuple[float, ...]
+
+    DRAWS = True
 
     def seconds(self, u: float, t: float) -> float:
         return self.samples[min(int(u * len(self.samples)), len(self.samples) - 1)]
