@@ -162,7 +162,7 @@ def run_metrics(metrics: dict, series: dict) -> dict:
 
 
 ENGINES = ("batched", "per-agent")
-CHUNK = 64  # runs per batch at most: the batch's recorded series stay within a few hundred MB
+CHUNK = 128  # runs per batch at most: a 32 s paper-flocking batch keeps about 0.5 GB (series, schedules)
 
 
 def run_chunk(base: Scenario, items: list[tuple[dict, int]], engine: str = "batched",

@@ -87,7 +87,12 @@ def fate_table(faults: Faults, links: list[tuple[str, int, int]], ticks: int) ->
     elif faults.epochs.first.empty or ticks == 0:
         return table
     else:
-        one_by_one = _decide(table, faults.epochs.first, 0 if faults.seed is None else faults.seed)
+        # a link no rule, partition or freeze touches has every message on time (as made)
+        plan = faults.epochs.first
+        rows = np.flatnonzero(_impaired(plan, links))
+        part = FateTable(tuple(links[r] for r in rows), delays[rows], table.cause[rows], table.copies[rows], faults.dt)
+        one_by_one = rows[_decide(part, plan, 0 if faults.seed is None else faults.seed)] if len(rows) else []
+        delays[rows], table.cause[rows], table.copies[rows] = part.delays, part.cause, part.copies
     for row in one_by_one:
         link = faults.link(*links[row])
         for seq in range(ticks):
@@ -105,6 +110,17 @@ def frozen_table(plan: FaultPlan, agents: np.ndarray, t: np.ndarray) -> np.ndarr
     for f in plan.freezes:
         out |= np.isin(agents, list(f.agents))[:, None] & ((f.start <= t) & (t < f.end))[None]
     return out
+
+
+def _impaired(plan: FaultPlan, links) -> np.ndarray:
+    """(L,) bool: links that a rule, a partition or a freeze of ``plan`` may touch."""
+    frozen = set().union(*(f.agents for f in plan.freezes))
+    return np.array([
+        any(c in r.channels and (r.links is None or (s, d) in r.links) for r in plan.rules)
+        or s in frozen or d in frozen
+        or (c == "est" and any(p.separates(s, d, p.start) for p in plan.partitions))
+        for c, s, d in links
+    ], dtype=bool)
 
 
 class _Draws:
@@ -125,7 +141,7 @@ class _Draws:
         return out
 
 
-def _decide(table: FateTable, plan: FaultPlan, seed: int) -> list[int]:
+def _decide(table: FateTable, plan: FaultPlan, seed: int) -> np.ndarray:
     """Fill ``table`` under ``plan``; returns the rows left to decide message by message."""
     links, dt = table.links, table.dt
     n_links, ticks = table.cause.shape
@@ -202,7 +218,7 @@ def _decide(table: FateTable, plan: FaultPlan, seed: int) -> list[int]:
     table.delays[rows] = delays[rows]
     table.cause[rows] = cause[rows]
     table.copies[rows] = copies[rows]
-    return np.flatnonzero(queued).tolist()
+    return np.flatnonzero(queued)
 
 
 def _losses(plan: FaultPlan, loss_rule: np.ndarray, judged: np.ndarray, seq: np.ndarray, t: np.ndarray,
