@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from tests.support import shortened
-from zflock.agent.faults import parse_fault_text
+from zflock.agent.faults import Faults, parse_fault_text
+from zflock.agent.inbox import AgentInbox, CommandInbox
 from zflock.tools.batched import BatchError, run_batch, run_schedule
 from zflock.tools.reference import run_reference
 from zflock.world.scenario_file import load_scenario
@@ -133,6 +134,25 @@ loss = { model = "pattern", every = 2 }
     np.testing.assert_array_equal(sc.cmd[:, 1], np.arange(6))
     np.testing.assert_array_equal(sc.sense, np.tile(np.arange(6)[:, None], (1, 5)))
     assert sc.lags() == (0, 2, 1)
+
+
+@pytest.mark.parametrize("name", list(PLANS))
+def test_the_schedule_is_what_the_reference_receivers_use(paper, name):
+    # the schedule from the fate tables against the per-agent receivers, tick by tick
+    s = shortened(paper, 1.5).with_faults(plan(name)).with_seed(21)
+    sc = run_schedule(s)
+    faults = Faults(s.faults, s.dt, s.seed)
+    inboxes = [AgentInbox(s.agent_config(i + 1, "batched"), faults) for i in range(s.n)]
+    commands = CommandInbox(s.n, faults)
+    for tick in range(s.ticks):
+        for i, inbox in enumerate(inboxes):
+            use = inbox.at(tick)
+            m = len(use.estimates)
+            assert sc.sense[tick, i] == use.sense
+            assert sc.est[tick, i, :m].tolist() == [-1 if x is None else x for x in use.estimates]
+            assert sc.observed[tick, i, :m].tolist() == ([True] * m if use.observed is None else use.observed.tolist())
+            assert sc.frozen[tick, i] == use.frozen
+        assert sc.cmd[tick].tolist() == [-1 if x is None else x for x in commands.at(tick)]
 
 
 def test_runs_that_cannot_share_a_batch_are_refused(paper):
