@@ -6,6 +6,7 @@ agents are frozen; every fate is a pure function of ``(seed, channel, src, dst, 
 
 Modules: :mod:`.models` (ramps, loss and delay models), :mod:`.plan` (the plan),
 :mod:`.files` (reading and writing plan TOML), :mod:`.fates` (the fates of one link),
+:mod:`.fate_tables` (the fates of all links x ticks of a lockstep run as arrays),
 :mod:`.epochs` (the plans of a run over time, live changes), :mod:`.lockstep` (ticks),
 :mod:`.ledger` (what was injected), :mod:`.realtime` (wall-clock delivery at the transport
 seam) and :mod:`.control` (realtime live control and ledgers). The names callers use are
