@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from zflock.agent.faults.fates import BLOCK, DELAY, DUP, DUP_DELAY, LOSS, LOSS2, block_draws
-from zflock.agent.faults.lockstep import Faults, late_ticks
-from zflock.agent.faults.plan import CHANNEL_CODE, TICK_EPS, FaultPlan
+from zflock.agent.faults.lockstep import Faults, late_ticks_array
+from zflock.agent.faults.plan import CHANNEL_CODE, FaultPlan
 
 CAUSES = ("loss", "partition", "freeze", "queue")  # cause code k + 1; 0: delivered
 _FIELDS = ("loss", "delay", "duplicate", "order", "rate")
@@ -58,9 +58,8 @@ class FateTable:
     def due(self) -> np.ndarray:
         """(L, T, 2) int: the tick each copy is delivered at (:meth:`LockstepLink.due`); -1: no copy."""
         present = ~np.isnan(self.delays)
-        late = np.ceil(np.where(present, self.delays, 0.0) / self.dt - TICK_EPS)
         seq = np.arange(self.delays.shape[1])[None, :, None]
-        return np.where(present, seq + np.maximum(late, 0.0).astype(np.int64), -1)
+        return np.where(present, seq + late_ticks_array(np.where(present, self.delays, 0.0), self.dt), -1)
 
     @functools.cached_property
     def held(self) -> np.ndarray:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import heapq
 import math
 
+import numpy as np
+
 from zflock.agent.faults.epochs import Epochs, adopt_seed
 from zflock.agent.faults.fates import ON_TIME, Fate, LinkFates
 from zflock.agent.faults.plan import NO_FAULTS, TICK_EPS, FaultPlan
@@ -62,6 +64,11 @@ class LockstepLink:
 def late_ticks(delay: float, dt: float) -> int:
     """Whole ticks a message ``delay`` seconds late misses."""
     return max(0, math.ceil(delay / dt - TICK_EPS))
+
+
+def late_ticks_array(delays: np.ndarray, dt: float) -> np.ndarray:
+    """:func:`late_ticks` of every delay (s) of ``delays`` (finite), as int64."""
+    return np.maximum(0.0, np.ceil(delays / dt - TICK_EPS)).astype(np.int64)
 
 
 class Faults:
