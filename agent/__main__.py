@@ -16,6 +16,7 @@ from zflock.agent.body import ROBOTS, DiffDriveBody, DiffDriveDriver, DiffDriveG
 from zflock.agent.config import AgentConfig, BodyConfig
 from zflock.agent.faults import FaultPlanError, Faults, load_fault_plan, parse_fault_text
 from zflock.agent.lifecycle import cpu_since, die_with_parent, end_on_signals, process_usage
+from zflock.agent.options import OptionsError, take_checked
 from zflock.agent.process import AgentError, run_agent
 from zflock.agent.remote import FetchError, fetch_plan
 from zflock.agent.status import serve_process_status
@@ -45,8 +46,18 @@ def _body(args, body_config: BodyConfig, agent_id: int, period_s: float, watchdo
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` (``zflock agent --help`` lists the options) and run; the exit code."""
-    from zflock.agent.cli import agent_app  # typer: not in the zygote's memory, see agent.cli
+    """Parse ``argv`` (``zflock agent --help`` lists the options), check them, and run them in
+    a process of the same PID with no parser (agent.options): the exit code. The options
+    already checked for these words (:func:`zflock.agent.options.take_checked`) run at once."""
+    words = sys.argv[1:] if argv is None else argv
+    try:
+        checked = take_checked(words)
+    except OptionsError as exc:
+        print(f"error: agent: {exc}", file=sys.stderr)
+        return 2
+    if checked is not None:
+        return run_process(checked)
+    from zflock.agent.cli import agent_app  # typer: not in the agent's memory, see agent.options
     from zflock.tools.cliargs import run_app
 
     return run_app(agent_app, argv, "python -m zflock.agent", "agent")

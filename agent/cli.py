@@ -1,11 +1,13 @@
 """``zflock agent`` / ``python -m zflock.agent``: the agent process's command line.
 
 Kept apart from :mod:`zflock.agent.__main__`, which the zygote imports before it forks the
-agents: typer is loaded only by a process that parses a command line.
+agents: typer is loaded only by a process that parses a command line, and that process
+replaces itself by the agent once the options are checked (:mod:`zflock.agent.options`).
 """
 
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 from typing import Annotated, Literal, Optional
 
@@ -65,13 +67,18 @@ def agent_command(
     faults: Annotated[Optional[str], typer.Option(
         "--faults", metavar="FILE", callback=check_readable_file, help="the run's fault plan TOML (with its seed)")] = None,
     best_effort: Annotated[bool, typer.Option("--best-effort", help="best-effort publishers (lossy UDP links)")] = False,
-) -> int:
+) -> None:
     """One agent: --config FILE (what zflock run starts), or --id I to fetch its share of the run
-    from the world over Zenoh; runs the run and exits when it ends."""
+    from the world over Zenoh; runs the run and exits when it ends. Once checked, the options
+    go to a parser-free agent process with the same PID (agent.options)."""
     options = agent_options(**locals())
-    from zflock.agent.__main__ import run_process
+    from zflock.agent.options import exec_checked
 
-    return run_process(options)
+    words = sys.argv[1:]  # the agent's own: after `zflock agent`, or of `python -m zflock.agent`
+    try:
+        exec_checked(options, words[1:] if words[:1] == ["agent"] else words)
+    except OSError as exc:
+        raise ArgError(f"agent: cannot start {sys.executable}: {exc.strerror}") from None
 
 
 def body_options(agent_id, body_config, **flags) -> BodyConfig:

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import zenoh
 
+from zflock.agent.tables import TableReader
 from zflock.agent.wire import Codec
 from zflock.world.runfolder import claim_run_folder
 from zflock.tools.launcher import Child, RunResult, _end_all, _finish, _supervise, new_run_id
@@ -108,86 +109,77 @@ def load_hosts(path: str | Path) -> HostsPlan:
         raise HostsError(f"{source}: cannot read: {exc}")
     except tomllib.TOMLDecodeError as exc:
         raise HostsError(f"{source}: TOML syntax error: {exc}")
-
-    def fail(field: str, problem: str) -> HostsError:
-        return HostsError(f"{source}: {field}: {problem}")
-
-    unknown = set(data) - {"port", "subnet", "hosts", "tls", "ssh_config"}
-    if unknown:
-        raise fail(sorted(unknown)[0], "unknown key")
-    port = data.get("port", 7447)
-    if type(port) is not int or not 0 < port < 65536:
-        raise fail("port", f"expected a TCP port, got {port!r}")
-    subnet = data.get("subnet", "10.77.0.0/24")
+    top = TableReader(data, "", source, HostsError)
+    port = top.integer("port", 7447, low=1)
+    if port > 65535:
+        raise top.fail("port", f"expected a TCP port, got {port}")
+    subnet = top.string("subnet", "10.77.0.0/24")
     try:
         ipaddress.ip_network(subnet)
-    except (TypeError, ValueError) as exc:
-        raise fail("subnet", str(exc))
-    tls = data.get("tls")
-    if tls is not None:
-        if not isinstance(tls, str) or not tls:
-            raise fail("tls", f"expected the path of a `zflock secure` folder, got {tls!r}")
-        tls = (Path(path).parent / tls).resolve()
-        if not (tls / "router.json5").is_file():
-            raise fail("tls", f"{tls} has no router.json5 (write it with zflock secure)")
-    ssh_config = data.get("ssh_config")
-    if ssh_config is not None:
-        if not isinstance(ssh_config, str) or not (Path(path).parent / ssh_config).is_file():
-            raise fail("ssh_config", f"expected the path of an ssh client config file, got {ssh_config!r}")
-        ssh_config = (Path(path).parent / ssh_config).resolve()
-    rows = data.get("hosts")
-    if not isinstance(rows, list) or not rows:
-        raise fail("hosts", "expected a non-empty array of [[hosts]] tables")
-    hosts = []
-    for k, row in enumerate(rows):
-        where = f"hosts[{k}]"
-        if not isinstance(row, dict):
-            raise fail(where, "expected a table")
-        unknown = set(row) - {"name", "address", "router", "world", "agents", "mode", "ssh_host", "venv"}
-        if unknown:
-            raise fail(f"{where}.{sorted(unknown)[0]}", "unknown key")
-        name, address = row.get("name"), row.get("address")
-        if not isinstance(name, str) or not name:
-            raise fail(f"{where}.name", "missing or not a string")
-        try:
-            ipaddress.IPv4Address(address)
-        except (TypeError, ValueError):
-            raise fail(f"{where}.address", f"expected an IPv4 address, got {address!r}")
-        agents = row.get("agents", [])
-        if not isinstance(agents, list) or any(type(a) is not int for a in agents):
-            raise fail(f"{where}.agents", f"expected a list of agent ids, got {agents!r}")
-        flags = {key: row.get(key, False) for key in ("router", "world")}
-        for key, value in flags.items():
-            if type(value) is not bool:
-                raise fail(f"{where}.{key}", f"expected true or false, got {value!r}")
-        mode = row.get("mode", "client")
-        if mode not in MODES:
-            raise fail(f"{where}.mode", f"{mode!r} is not one of {', '.join(MODES)}")
-        if tls is not None and mode == "peer":
-            raise fail(f"{where}.mode", "peer links would bypass the router's access control: use client with tls")
-        remote = {key: row.get(key) for key in ("ssh_host", "venv")}
-        for key, value in remote.items():
-            if value is not None and (not isinstance(value, str) or not value):
-                raise fail(f"{where}.{key}", f"expected a non-empty string, got {value!r}")
-        hosts.append(Host(name, address, flags["router"], flags["world"], tuple(agents), mode, **remote))
+    except ValueError as exc:
+        raise top.fail("subnet", str(exc))
+    tls = _optional_path(top, "tls", "the path of a `zflock secure` folder")
+    if tls is not None and not (tls / "router.json5").is_file():
+        raise top.fail("tls", f"{tls} has no router.json5 (write it with zflock secure)")
+    ssh_config = _optional_path(top, "ssh_config", "the path of an ssh client config file")
+    if ssh_config is not None and not ssh_config.is_file():
+        raise top.fail("ssh_config", f"expected the path of an ssh client config file, got {top.get('ssh_config')!r}")
+    if not top.get("hosts"):
+        raise top.fail("hosts", "expected a non-empty array of [[hosts]] tables")
+    hosts = [_host(row, tls is not None) for row in top.tables("hosts")]
+    top.reject_unknown()
     for key in ("router", "world"):
         count = sum(getattr(h, key) for h in hosts)
         if count != 1:
-            raise fail("hosts", f"exactly one host must have {key} = true, {count} do")
+            raise top.fail("hosts", f"exactly one host must have {key} = true, {count} do")
     for key in ("name", "address"):
         values = [getattr(h, key) for h in hosts]
         if len(set(values)) != len(values):
-            raise fail("hosts", f"two hosts have the same {key}")
+            raise top.fail("hosts", f"two hosts have the same {key}")
     plan = HostsPlan(source, port, subnet, tuple(hosts), tls, ssh_config)
     if tls is not None:
         try:
             listening = json.loads(zenoh.Config.from_file(str(tls / "router.json5")).get_json("listen/endpoints"))
         except (zenoh.ZError, ValueError) as exc:
-            raise fail("tls", f"{tls}/router.json5: {exc}")
+            raise top.fail("tls", f"{tls}/router.json5: {exc}")
         if plan.router_endpoint not in listening:
-            raise fail("tls", f"{tls}/router.json5 listens on {listening}, not {plan.router_endpoint} "
-                              "(zflock secure --address ADDRESS --port PORT writes it)")
+            raise top.fail("tls", f"{tls}/router.json5 listens on {listening}, not {plan.router_endpoint} "
+                                  "(zflock secure --address ADDRESS --port PORT writes it)")
     return plan
+
+
+def _optional_path(top: TableReader, key: str, what: str) -> Path | None:
+    """The file's optional path ``key``, relative to the hosts file, resolved."""
+    if not top.has(key):
+        return None
+    value = top.get(key)
+    if not isinstance(value, str) or not value:
+        raise top.fail(key, f"expected {what}, got {value!r}")
+    return (Path(top.source).parent / value).resolve()
+
+
+def _host(row: TableReader, tls: bool) -> Host:
+    """One checked ``[[hosts]]`` table."""
+    name = row.string("name")
+    if not name:
+        raise row.fail("name", "must not be empty")
+    address = row.string("address")
+    try:
+        ipaddress.IPv4Address(address)
+    except ValueError:
+        raise row.fail("address", f"expected an IPv4 address, got {address!r}")
+    agents = tuple(row.ids("agents", None)) if row.has("agents") else ()
+    router, world = row.boolean("router", False), row.boolean("world", False)
+    mode = row.string("mode", "client", MODES)
+    if tls and mode == "peer":
+        raise row.fail("mode", "peer links would bypass the router's access control: use client with tls")
+    remote = {}
+    for key in ("ssh_host", "venv"):
+        remote[key] = row.string(key) if row.has(key) else None
+        if remote[key] == "":
+            raise row.fail(key, "expected a non-empty string, got ''")
+    row.reject_unknown()
+    return Host(name, address, router, world, agents, mode, **remote)
 
 
 def host_commands(

@@ -146,7 +146,7 @@ def start_child(role: str, module: str, argv: list[str], logs: Path, parent_pid:
         if module == "zflock.agent":
             # parsed and checked here, so that the forked agent needs no parser (agent.forked)
             from zflock.agent.cli import parse_agent_argv
-            from zflock.agent.forked import options_json
+            from zflock.agent.options import options_json
 
             module, argv = "zflock.agent.forked", [options_json(parse_agent_argv(argv))]
         return Child(role, zygote.spawn(module, argv, out, log, role), log)
