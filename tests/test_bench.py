@@ -150,6 +150,15 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     assert _positive(step["median_us"]) and step["p99_us"] >= step["median_us"]
     assert step["samples"] == 5 * 30
     assert r["realtime_20hz"] == f"{rt['missed_share']:.1%} missed"
+    # the standalone agents' memory is produced (not judged: a figure of the machine), from
+    # agents that were processes of their own (no zygote), the process's peak covering its image's
+    alone = data["standalone_agents"]
+    assert alone["n"] == 5 and r["standalone_agent_peak_rss_mb"] == alone["peak_rss_mb"]["max"]
+    for key in ("peak_rss_mb", "image_peak_rss_mb", "pss_mb"):
+        assert _positive(alone[key]["median"]) and alone[key]["max"] >= alone[key]["median"], key
+    assert alone["peak_rss_mb"]["max"] >= alone["image_peak_rss_mb"]["max"]
+    logs = runs / "standalone-n5" / "run" / "logs"
+    assert len(list(logs.glob("agent_*.out"))) == 5 and not (logs / "zygote.log").exists()
     # the ceiling sends what a real run sends: same sizes per message kind
     sizes = r["message_bytes"]
     for kind in ("sense", "estimate", "command"):
@@ -162,6 +171,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     # the page is this run's: its command, commit and measured figures, every section
     text = page.read_text()
     assert f"\n- command: `{data['command']}`\n" in text and f"\n- commit: {data['commit']}\n" in text
+    assert f"| {r['standalone_agent_peak_rss_mb']:.1f} |" in text and "Standalone: a run at N = 5" in text
     assert (f"| 5 | 7 | 30 | {r['bare']['ticks_per_s']:.0f} | {r['ceiling']['ticks_per_s']:.0f} | "
             f"{r['real']['ticks_per_s']:.0f} | ") in text
     # the ablation: every step ran at N = 5, side by side with bare, ceiling and real

@@ -13,6 +13,11 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
 - reference: the in-process reference (:func:`tools.reference.run_reference`), and the
   vectorised one (:func:`tools.vectorised.run_vectorised`).
 
+Then one real run at the smallest N whose agents are started as on a robot, ``zflock agent``
+processes of their own (:func:`tools.bench_probes.standalone_agents`): their peak resident
+memory, of the whole process (the command line's parse before its exec included) and of the
+agent's image.
+
 Then realtime runs (agents at ``REALTIME_HZ``) in ascending N up to the first that misses
 ``REALTIME_MISSED_LIMIT`` of its deadlines, and the vectorised reference at
 ``VECTORISED_N`` agents next to the per-agent one.
@@ -417,6 +422,12 @@ def run_bench(
                     f"repeat {r + 1}/{repeat}  N={n:<3d} bare {b:7.1f}  ceiling {c:7.1f}  real {x:7.1f}  "
                     f"reference {f:7.1f}  vectorised {v:7.0f} ticks/s  (real/ceiling {x / c:.2f}, real/bare {x / b:.2f})"
                 )
+        from zflock.tools.bench_probes import standalone_agents
+
+        scenario, source = scenarios[min(ns)]
+        log(f"standalone agents (zflock agent, as on a robot; not forked), N={min(ns)}")
+        standalone = attempt(f"standalone N={min(ns)}", root / f"standalone-n{min(ns)}",
+                             lambda folder: standalone_agents(scenario, source, folder))
         realtime_runs = []
         for n in sorted(realtime_ns):
             rt_ticks = int(round(realtime_s / 0.01)) + 1
@@ -472,6 +483,7 @@ def run_bench(
                     "world_ready_s": real["ready_s"],
                     "agent_peak_rss_mb": real["agent_peak_rss_mb"]["max"],
                     "agent_pss_mb": real["agent_pss_mb"]["median"] if real.get("agent_pss_mb") else None,
+                    "standalone_agent_peak_rss_mb": standalone["peak_rss_mb"]["max"] if n == standalone["n"] else None,
                     "realtime_20hz": (
                         f"{realtime_by_n[n]['missed_share']:.1%} missed" if n in realtime_by_n else REALTIME_NOT_RUN
                     ),
@@ -524,6 +536,7 @@ def run_bench(
                 largest_realtime_n(realtime_runs) if realtime_runs else REALTIME_NOT_RUN
             ),
         },
+        "standalone_agents": standalone,
         "large_reference": large,
         "ablation": ablation_summary({n: runs[n] for n in ns if n in ablation_ns}) if ablation_ns else None,
         "failed_runs": failed_runs,

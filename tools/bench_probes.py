@@ -1,6 +1,7 @@
-"""What the benchmark measures inside one process: the control step's and the codec's CPU per
-call (:func:`control_step_cpu`), and one agent's interpreter under cProfile
-(:func:`profile_agent`)."""
+"""What the benchmark measures inside one process or beside a run: the control step's and the
+codec's CPU per call (:func:`control_step_cpu`), one agent's interpreter under cProfile
+(:func:`profile_agent`), and the memory of agents started as a robot starts one
+(:func:`standalone_agents`)."""
 
 from __future__ import annotations
 
@@ -179,5 +180,38 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
     }
 
 
-# --------------------------------------------------------------------------------------
-# The benchmark
+def standalone_agents(scenario, source: Path, folder: Path) -> dict:
+    """A real lockstep run of ``scenario`` whose agents are not forked but started as the
+    systemd unit of deploy/ starts one, ``zflock agent`` (here ``python -m zflock.tools.cli
+    agent``, the same entry point); each agent's peak resident memory, MB, from the summary
+    it prints while alive: of the process (``peak_rss_mb``, getrusage: the command line's
+    parse before the exec included, agent.options) and of the agent's image alone
+    (``image_peak_rss_mb``, VmHWM), and its PSS."""
+    folder.mkdir(parents=True, exist_ok=True)
+    wrapper = folder / "python"
+    py = shlex.quote(sys.executable)
+    # the launcher starts `python -m zflock.agent ARGS` when it forks no agents
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; exec {py} -m zflock.tools.cli agent "$@"; fi\n'
+        f'exec {py} "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    from zflock.tools.bench import BenchError, _agent_summaries, real_once
+
+    real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
+    usages = [s["usage"] for s in _agent_summaries(folder / "run" / "logs")]
+
+    def mb(key: str) -> dict:
+        values = [u[key] / 1024.0 for u in usages if u.get(key)]
+        if len(values) != scenario.n:
+            raise BenchError(f"run {folder}: {len(values)} of {scenario.n} standalone agents reported {key}")
+        return {"median": float(np.median(values)), "max": max(values)}
+
+    return {
+        "n": scenario.n,
+        "command": "zflock agent --config FILE ... (python -m zflock.tools.cli agent)",
+        "peak_rss_mb": mb("max_rss_kb"),
+        "image_peak_rss_mb": mb("vm_hwm_kb"),
+        "pss_mb": mb("pss_kb"),
+    }

@@ -25,7 +25,7 @@ def bench_table(result: dict) -> Table:
     for header in (
         "N", "edges", "ticks", "bare\nticks/s", "ceiling\nticks/s", "real\nticks/s", "real/\nceiling", "real/\nbare",
         "reference\nticks/s",
-        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent MB\npeak RSS / PSS", "ready s\nfrom launch", "realtime\n20 Hz",
+        "vectorised\nticks/s", "step CPU us\nmedian / p99", "agent MB\npeak RSS / PSS", "standalone\nagent MB", "ready s\nfrom launch", "realtime\n20 Hz",
     ):
         table.add_column(header, justify="right")
     for r in result["results"]:
@@ -43,6 +43,7 @@ def bench_table(result: dict) -> Table:
             f"{r['vectorised']['ticks_per_s']:.0f}",
             f"{step['median_us']:.0f} / {step['p99_us']:.0f}",
             f"{r['agent_peak_rss_mb']:.1f} / " + ("-" if r.get("agent_pss_mb") is None else f"{r['agent_pss_mb']:.1f}"),
+            "-" if r.get("standalone_agent_peak_rss_mb") is None else f"{r['standalone_agent_peak_rss_mb']:.1f}",
             f"{r['startup_to_ready_s']:.2f}",
             r["realtime_20hz"],
         )

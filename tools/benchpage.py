@@ -51,6 +51,8 @@ def _lockstep(result: dict) -> list[str]:
     for r in result["results"]:
         step = r["control_step_cpu_us"]
         pss = "-" if r.get("agent_pss_mb") is None else f"{r['agent_pss_mb']:.1f}"
+        alone = r.get("standalone_agent_peak_rss_mb")
+        standalone = "-" if alone is None else f"{alone:.1f}"
         rows.append([
             r["n"], r["edges"], r["ticks"],
             f"{r['bare']['ticks_per_s']:.0f}", f"{r['ceiling']['ticks_per_s']:.0f}", f"{r['real']['ticks_per_s']:.0f}",
@@ -58,15 +60,26 @@ def _lockstep(result: dict) -> list[str]:
             f"{r['real_over_bare']:.2f}", f"{r['ceiling_over_bare']:.2f}",
             f"{r['reference']['ticks_per_s']:.0f}", f"{r['vectorised']['ticks_per_s']:.0f}",
             f"{step['median_us']:.0f} / {step['p99_us']:.0f}",
-            f"{r['agent_peak_rss_mb']:.1f} / {pss}", f"{r['startup_to_ready_s']:.2f}", r["realtime_20hz"],
+            f"{r['agent_peak_rss_mb']:.1f} / {pss}", standalone,
+            f"{r['startup_to_ready_s']:.2f}", r["realtime_20hz"],
         ])
     headers = [
         "N", "edges", "ticks", "bare ticks/s", "ceiling ticks/s", "real ticks/s", "real/ceiling",
         "real/ceiling per repetition", "real/bare", "ceiling/bare",
         "reference ticks/s", "vectorised ticks/s", "control step CPU us median / p99",
-        "agent MB peak RSS / PSS", "ready s from launch", "realtime 20 Hz",
+        "agent MB peak RSS / PSS", "standalone agent MB peak RSS", "ready s from launch", "realtime 20 Hz",
     ]
-    return ["## Lockstep", "", *markdown_table(headers, rows)]
+    lines = ["## Lockstep", "", *markdown_table(headers, rows)]
+    alone = result.get("standalone_agents")
+    if alone:
+        lines += ["", (
+            f"Agent MB: the forked agents' largest peak RSS (VmHWM) and median PSS. Standalone: a run at N = "
+            f"{alone['n']} whose agents are `zflock agent` processes of their own, as on a robot; the largest peak "
+            f"RSS of the process, the parse of its command line before the exec included (getrusage), "
+            f"{alone['peak_rss_mb']['max']:.1f} MB (median {alone['peak_rss_mb']['median']:.1f}); of the agent's "
+            f"image alone {alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB."
+        )]
+    return lines
 
 
 def _realtime(result: dict) -> list[str]:
