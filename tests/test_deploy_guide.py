@@ -1,22 +1,32 @@
 """deploy/README.md as written: the pose-feed format it gives is the one the world decodes,
-every zflock command in it names options the command has, the shipped unit restarts a robot
-after a clean end of run, and the files it lists exist."""
+and its Python line puts a frame the world's decoder reads; every zflock command in it names
+options the command has; the shipped unit restarts a robot after a clean end of run and,
+copied where the guide installs it, passes ``systemd-analyze verify``; the files it lists
+exist. (Which test exercises each line of the guide: its "What is tested where".)"""
 
 from __future__ import annotations
 
+import queue
 import re
 import shlex
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import typer
+import zenoh
 
+from zflock.agent.transport import zenoh_config
 from zflock.agent.wire import POSE_FEED_KEY, decode_pose_frame
 from zflock.tools.cli import app
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 GUIDE = (DEPLOY / "README.md").read_text()
+SYSTEM_UNITS = Path("/usr/lib/systemd/system")  # the targets the unit names (network-online, multi-user)
 
 
 def code_lines() -> list[str]:
@@ -61,3 +71,60 @@ def test_the_unit_restarts_a_robot_for_the_next_run_and_the_listed_files_exist()
     files = GUIDE.split("## Files", 1)[1].split("\n## ", 1)[0]
     for name in re.findall(r"^\| `([\w@.\-/]+)` \|", files, re.M):
         assert (DEPLOY / name).exists(), name
+
+
+@pytest.mark.processes
+def test_the_python_line_of_the_guide_puts_a_frame_the_world_decodes():
+    (line,) = [ln for ln in code_lines() if ln.startswith("session.put(")]
+    received = queue.SimpleQueue()
+    # one session: its own subscriber gets the put with no link to prove
+    with zenoh.open(zenoh_config("peer", listen=[], connect=[])) as session:
+        subscriber = session.declare_subscriber(POSE_FEED_KEY, lambda sample: received.put(sample.payload.to_bytes()))
+        exec(line, {"session": session, "msgpack": msgpack, "seq": 3, "t": 0.25, "ids": [2, 5],
+                    "flat": [1.0, 2.0, 0.5, -1.0, 0.0, 3.0]})
+        frame = decode_pose_frame(received.get(timeout=10.0))
+        subscriber.undeclare()
+    assert (frame.seq, frame.t, frame.ids) == (3, 0.25, (2, 5))
+    np.testing.assert_allclose(frame.poses, [[1.0, 2.0, 0.5], [-1.0, 0.0, 3.0]])
+
+
+def installed_root(root: Path, unit_text: str) -> Path:
+    """``root`` holding what the guide's install steps put in place: the unit in
+    /etc/systemd/system, the environment file as /etc/zflock/robot.env, the venv's
+    ``zflock`` program (this environment's, copied) and the system's own units."""
+    system = root / "etc" / "systemd" / "system"
+    system.mkdir(parents=True)
+    (system / "zflock-agent@.service").write_text(unit_text)
+    (root / "etc" / "zflock").mkdir()
+    shutil.copy(DEPLOY / "agent.env.example", root / "etc" / "zflock" / "robot.env")
+    venv_bin = root / "opt" / "zflock" / "venv" / "bin"
+    venv_bin.mkdir(parents=True)
+    shutil.copy(Path(sys.executable).parent / "zflock", venv_bin / "zflock")
+    shutil.copytree(SYSTEM_UNITS, root / SYSTEM_UNITS.relative_to("/"), symlinks=True)
+    return root
+
+
+def verify(root: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(["systemd-analyze", "verify", f"--root={root}", "zflock-agent@robot.service"],
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.processes
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None or not SYSTEM_UNITS.is_dir(),
+                    reason="needs systemd-analyze and the system's units (Debian package systemd)")
+def test_systemd_analyze_verifies_the_unit_where_the_guide_installs_it(tmp_path):
+    """Proves: the unit parses with no warning (every section, key and value known to this
+    systemd), its instance resolves, its ExecStart program exists at the guide's path, and
+    the units it names exist. Not proven: that systemd starts it (systemd is not PID 1 here),
+    that the user zflock and the EnvironmentFile exist at start, the sandboxing at run time."""
+    unit = (DEPLOY / "zflock-agent@.service").read_text()
+    done = verify(installed_root(tmp_path / "root", unit))
+    assert (done.returncode, done.stdout + done.stderr) == (0, "")
+    # the check reads this very file: a wrong value is named with its line
+    line = unit.splitlines().index("Restart=always") + 1
+    bad = verify(installed_root(tmp_path / "bad", unit.replace("\nRestart=always\n", "\nRestart=sometimes\n")))
+    assert f"zflock-agent@.service:{line}: Failed to parse service restart specifier, ignoring: sometimes" in bad.stderr
+    # and ExecStart's program is looked for at the guide's install path
+    (tmp_path / "root" / "opt" / "zflock" / "venv" / "bin" / "zflock").unlink()
+    gone = verify(tmp_path / "root")
+    assert gone.returncode != 0 and "Command /opt/zflock/venv/bin/zflock is not executable" in gone.stderr
