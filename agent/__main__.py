@@ -45,13 +45,12 @@ def _body(args, body_config: BodyConfig, agent_id: int, period_s: float, watchdo
     return DiffDriveBody(DiffDriveDriver(SerialLine(args.serial, args.baud), geometry), watchdog_s)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` (``zflock agent --help`` lists the options), check them, and run them in
-    a process of the same PID with no parser (agent.options): the exit code. The options
-    already checked for these words (:func:`zflock.agent.options.take_checked`) run at once."""
-    words = sys.argv[1:] if argv is None else argv
+def main(argv: list[str] | None = None, prog: str = "python -m zflock.agent") -> int:
+    """Parse ``argv`` (``zflock agent --help`` lists the options), check them, and start this
+    process over with them checked (agent.options: the same PID, no parser in its memory),
+    where they run: the exit code."""
     try:
-        checked = take_checked(words)
+        checked = take_checked()
     except OptionsError as exc:
         print(f"error: agent: {exc}", file=sys.stderr)
         return 2
@@ -60,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     from zflock.agent.cli import agent_app  # typer: not in the agent's memory, see agent.options
     from zflock.tools.cliargs import run_app
 
-    return run_app(agent_app, argv, "python -m zflock.agent", "agent")
+    return run_app(agent_app, argv, prog, "agent")
 
 
 def run_process(args) -> int:

@@ -74,9 +74,8 @@ def agent_command(
     options = agent_options(**locals())
     from zflock.agent.options import exec_checked
 
-    words = sys.argv[1:]  # the agent's own: after `zflock agent`, or of `python -m zflock.agent`
     try:
-        exec_checked(options, words[1:] if words[:1] == ["agent"] else words)
+        exec_checked(options)
     except OSError as exc:
         raise ArgError(f"agent: cannot start {sys.executable}: {exc.strerror}") from None
 

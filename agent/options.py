@@ -4,11 +4,12 @@ command line to a parser-free agent process.
 The options are parsed and checked once, by typer (:func:`zflock.agent.cli.agent_options`),
 and then cross to a process that imports no parser: an agent the zygote forks gets them as
 its one argument (:mod:`zflock.agent.forked`), and ``zflock agent ...`` / ``python -m
-zflock.agent ...`` replace themselves (``exec``: the same PID, so systemd's and the
-launcher's process stays the agent) by ``python -m zflock.agent WORDS`` with the options in
-the environment variable :data:`CHECKED_OPTIONS`. That process runs the agent at once: its
-image holds none of typer, click or their imports (about 6 MB of resident memory), and
-``ps`` still shows the words it was started with.
+zflock.agent ...`` start themselves over (``exec``: the same PID, so systemd's and the
+launcher's process stays the agent; the same command line, so ``ps`` shows what was typed)
+with the options in the environment variable :data:`CHECKED_OPTIONS`. There they run at
+once: the agent's image holds none of typer, click or their imports (about 6 MB of
+resident memory). Nothing runs before the exec but the parse and its checks, so a bad
+option is still one line and exit 2 before anything starts.
 """
 
 from __future__ import annotations
@@ -46,24 +47,25 @@ def options_from_json(text: str) -> SimpleNamespace:
     return SimpleNamespace(**options)
 
 
-def exec_checked(options: SimpleNamespace, words: list[str]) -> None:
-    """Replace this process by ``python -m zflock.agent WORDS`` running ``options``; returns
-    only when the interpreter cannot be started (OSError)."""
+def exec_checked(options: SimpleNamespace) -> None:
+    """Start this process over (exec: the same PID) with the command line it was started
+    with, ``sys.orig_argv`` (interpreter options and wrappers such as a profiler included),
+    and ``options`` in :data:`CHECKED_OPTIONS`; returns only when that fails (OSError)."""
     for stream in (sys.stdout, sys.stderr):
         stream.flush()
-    env = os.environ | {CHECKED_OPTIONS: json.dumps({"words": words, "options": options_json(options)})}
-    os.execve(sys.executable, [sys.executable, "-m", "zflock.agent", *words], env)
+    handed = json.dumps({"argv": sys.orig_argv[1:], "options": options_json(options)})
+    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], os.environ | {CHECKED_OPTIONS: handed})
 
 
-def take_checked(words: list[str]) -> SimpleNamespace | None:
-    """The options handed over by :func:`exec_checked` to this process, started with
-    ``words``, removed from the environment (no child inherits them); None when there are
-    none. OptionsError when they were checked for other words (a stale variable)."""
+def take_checked() -> SimpleNamespace | None:
+    """The options :func:`exec_checked` handed to this process, removed from the environment
+    (no child inherits them); None when there are none. OptionsError when they were checked
+    for another command line (a variable left over in the environment)."""
     text = os.environ.pop(CHECKED_OPTIONS, None)
     if text is None:
         return None
     handed = json.loads(text)
-    if handed["words"] != words:
+    if handed["argv"] != sys.orig_argv[1:]:
         raise OptionsError(f"{CHECKED_OPTIONS} holds the options of another command line "
-                           f"({' '.join(handed['words'])!r}): unset it")
+                           f"({' '.join(handed['argv'])!r}): unset it")
     return options_from_json(handed["options"])

@@ -148,8 +148,9 @@ def fake_bench_run(rate: float) -> dict:
 def fixed_bench_runs(monkeypatch) -> None:
     """Replace the bench's runs by fixed numbers: bare 400, 500, 600 (over and over), ceiling 100, 200, 300 and
     real 50, 60, 240 ticks/s in turn, the first real attempt failing; every ablation step
-    (bare with a stack) 250; reference 1000 and vectorised 5000."""
+    (bare with a stack) 250; reference 1000 and vectorised 5000; standalone agents 45 MB."""
     import zflock.tools.bench as bench
+    import zflock.tools.bench_probes as bench_probes
 
     rates = {"bare": itertools.cycle([400.0, 500.0, 600.0]), "ceiling": iter([100.0, 200.0, 300.0]),
              "real": iter([50.0, 60.0, 240.0])}
@@ -166,5 +167,8 @@ def fixed_bench_runs(monkeypatch) -> None:
         bench, "bare_once",
         lambda s, src, folder, stack=None: fake_bench_run(250.0 if stack else next(rates["bare"])),
     )
+    standalone = {"median": 45.0, "max": 45.0}
+    monkeypatch.setattr(bench_probes, "standalone_agents", lambda s, src, folder: {
+        "n": s.n, "command": "fixed", "peak_rss_mb": standalone, "image_peak_rss_mb": standalone, "pss_mb": standalone})
     monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
     monkeypatch.setattr(bench, "vectorised_once", lambda s: {"ticks_per_s": 5000.0, "wall_s": 0.02})

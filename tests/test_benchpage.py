@@ -68,7 +68,9 @@ def test_the_page_holds_every_table_of_the_run_with_its_facts(result):
     # bare 400, 500, 600: real/bare 0.125, 0.12, 0.4 and ceiling/bare 0.25, 0.4, 0.5 per repetition
     assert row.startswith("| 5 | 7 | 5 | 500 | 200 | 60 | 0.50 | 0.50, 0.30, 0.80 | 0.12 | 0.40 | 1000 | 5000 | ")
     step = result["results"][0]["control_step_cpu_us"]
-    assert row.endswith(f" | {step['median_us']:.0f} / {step['p99_us']:.0f} | 41.0 / - | 2.00 | not measured |")
+    # the fixed standalone agents: 45 MB at the smallest N
+    assert row.endswith(f" | {step['median_us']:.0f} / {step['p99_us']:.0f} | 41.0 / - | 45.0 | 2.00 | not measured |")
+    assert "Standalone: a run at N = 5 whose agents are `zflock agent` processes of their own" in page
     # realtime, the large reference, the CPU per tick of both kinds, the failed attempt
     assert "Largest N under 1%: **None**" in page
     assert "| 5 | 2 (2.00%) | 5.0% | 3 | 1 | 4 of 101 | 0.40 | 101 | 1235 |" in page

@@ -422,12 +422,12 @@ def run_bench(
                     f"repeat {r + 1}/{repeat}  N={n:<3d} bare {b:7.1f}  ceiling {c:7.1f}  real {x:7.1f}  "
                     f"reference {f:7.1f}  vectorised {v:7.0f} ticks/s  (real/ceiling {x / c:.2f}, real/bare {x / b:.2f})"
                 )
-        from zflock.tools.bench_probes import standalone_agents
+        from zflock.tools import bench_probes
 
         scenario, source = scenarios[min(ns)]
         log(f"standalone agents (zflock agent, as on a robot; not forked), N={min(ns)}")
         standalone = attempt(f"standalone N={min(ns)}", root / f"standalone-n{min(ns)}",
-                             lambda folder: standalone_agents(scenario, source, folder))
+                             lambda folder: bench_probes.standalone_agents(scenario, source, folder))
         realtime_runs = []
         for n in sorted(realtime_ns):
             rt_ticks = int(round(realtime_s / 0.01)) + 1

@@ -1,11 +1,9 @@
 """``zflock``: the command line. Thin: every command calls a library function.
 
-One typer app per area, composed here: the runs (tools/cli_runs.py), ``fault``
-(tools/cli_fault.py), ``proxy`` (tools/cli_proxy.py), ``router`` (tools/router.py),
-``world`` and ``posefeed`` (world/cli.py), ``agent`` (agent/cli.py), ``report``, ``export``,
-``view`` (tools/report.py) and ``bench`` (tools/bench.py). :class:`Areas` imports and builds
-an area's commands only when they are run or listed, so that a process command such as
-``zflock agent`` on a robot carries no more than ``python -m zflock.agent`` does.
+The commands are composed in :mod:`zflock.tools.cli_areas` (``app``), whose typer and click
+this module imports only when a command other than ``zflock agent`` runs: that one is an
+agent process (what the systemd unit of deploy/ runs), handled as ``python -m zflock.agent``
+is, so that its process carries no more than that one does (agent.options).
 Conventions (exit codes, run folders, checks, waits, signals): docs/cli.md.
 """
 
@@ -13,66 +11,11 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Annotated
-
-import typer
-from typer.core import TyperGroup
-
-from zflock.tools.cliargs import new_app, run_app
-
-# command -> (module, its typer app, whether the app is the command itself: a group)
-AREAS = {
-    **{name: ("zflock.tools.cli_runs", "runs_app", False)
-       for name in ("check", "scenarios", "run", "reference", "sweep", "secure")},
-    "fault": ("zflock.tools.cli_fault", "fault_app", True),
-    "proxy": ("zflock.tools.cli_proxy", "proxy_app", False),
-    "router": ("zflock.tools.router", "router_app", False),
-    "world": ("zflock.world.cli", "world_app", False),
-    "posefeed": ("zflock.world.cli", "world_app", False),
-    "agent": ("zflock.agent.cli", "agent_app", False),
-    **{name: ("zflock.tools.report", "report_app", False) for name in ("report", "export", "view")},
-    "bench": ("zflock.tools.cli_bench", "bench_app", False),
-    "wheels": ("zflock.tools.wheels", "wheels_app", False),
-    **{name: ("zflock.tools.estopctl", "estop_app", False) for name in ("stop", "resume")},
-    "ps": ("zflock.tools.ps", "ps_app", False),
-}
-
-
-class Areas(TyperGroup):
-    """The top-level group: an area's module is imported when one of its commands is needed."""
-
-    def list_commands(self, ctx):
-        return sorted(AREAS)
-
-    def get_command(self, ctx, name):
-        if name not in AREAS:
-            return None
-        module, attr, is_group = AREAS[name]
-        command = typer.main.get_command(getattr(importlib.import_module(module), attr))
-        if is_group:
-            command.name = name
-            return command
-        return command.commands[name] if hasattr(command, "commands") else command
-
-
-def _version(value: bool) -> None:
-    if value:
-        from importlib import metadata
-
-        typer.echo(f"zflock {metadata.version('zflock')}")
-        raise typer.Exit(0)
-
-
-app = new_app(help="Distributed formation control over Zenoh.", cls=Areas, no_args_is_help=True)
-
-
-@app.callback()
-def _root(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
-                                                help="print the version and exit")] = False) -> None:
-    """Distributed formation control over Zenoh (docs/cli.md: exit codes, run folders, signals)."""
 
 
 def __getattr__(name: str):
+    if name == "app":
+        return importlib.import_module("zflock.tools.cli_areas").app
     # the runs area's console and summaries, for importers of this module's former contents
     if name in ("console", "_liveness_summary", "_fault_summary"):
         return getattr(importlib.import_module("zflock.tools.cli_runs"), name)
@@ -80,7 +23,15 @@ def __getattr__(name: str):
 
 
 def main() -> None:
-    sys.exit(run_app(app, sys.argv[1:], "zflock"))
+    argv = sys.argv[1:]
+    if argv[:1] == ["agent"]:
+        from zflock.agent.__main__ import main as agent_main
+
+        sys.exit(agent_main(argv[1:], "zflock agent"))
+    from zflock.tools.cli_areas import app
+    from zflock.tools.cliargs import run_app
+
+    sys.exit(run_app(app, argv, "zflock"))
 
 
 if __name__ == "__main__":
