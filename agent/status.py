@@ -8,8 +8,8 @@ tick from the world's STATUS stream, so the query costs the process nothing whil
 
 from __future__ import annotations
 
+import functools
 import os
-import socket
 import time
 
 import zenoh
@@ -27,14 +27,22 @@ def zflock_version() -> str:
         return "unknown"
 
 
-def process_identity(run_id: str, role: str, clock: str) -> dict:
+def process_identity(run_id: str, role: str, clock: str, started_wall: float) -> dict:
     """The body of a process's status reply."""
-    return {"run_id": run_id, "role": role, "host": socket.gethostname(), "pid": os.getpid(),
-            "version": zflock_version(), "wire": WIRE_VERSION, "clock": clock, "started_wall": time.time()}
+    # uname's node name is what gethostname(2) returns, without importing socket
+    return {"run_id": run_id, "role": role, "host": os.uname().nodename, "pid": os.getpid(),
+            "version": zflock_version(), "wire": WIRE_VERSION, "clock": clock, "started_wall": started_wall}
 
 
 def serve_process_status(session: zenoh.Session, run_id: str, role: str, clock: str) -> zenoh.Queryable:
-    """Declare this process's status queryable; undeclare it before the session closes."""
+    """Declare this process's status queryable; undeclare it before the session closes. The
+    reply is made at the first query: looking up the version imports importlib.metadata
+    (about 2 MB resident with what it imports), which only a process that is asked pays."""
     key = Keys(run_id).process_status(role)
-    reply = Codec(run_id, 1).status(-1, process_identity(run_id, role, clock))
-    return session.declare_queryable(key, lambda query: query.reply(key, reply))
+    started = time.time()
+
+    @functools.cache
+    def reply() -> bytes:
+        return Codec(run_id, 1).status(-1, process_identity(run_id, role, clock, started))
+
+    return session.declare_queryable(key, lambda query: query.reply(key, reply()))

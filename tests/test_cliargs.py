@@ -11,7 +11,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from zflock.tools.cli import AREAS, app
+from zflock.tools.cli_areas import AREAS, app
 from zflock.tools.cliargs import check_serial, locator_problem
 
 

@@ -222,8 +222,9 @@ def test_a_zygote_that_cannot_import_says_so_in_one_line(tmp_path):
 @pytest.mark.processes
 def test_what_the_zygote_preimports_leaves_out_what_a_lockstep_agent_never_runs():
     """Every forked agent carries the zygote's imports in its resident memory: the realtime
-    loop, statistics (with decimal, fractions, random), tomllib, subprocess and pathlib
-    (with urllib) are imported only where they are used."""
+    loop, statistics (with decimal, fractions, random), tomllib, subprocess, pathlib (with
+    urllib), socket and importlib.metadata are imported only where they are used, and no
+    command-line parser at all."""
     probe = (
         "import sys; before = set(sys.modules); import zflock.agent.zygote, zflock.agent.forked; "
         "print(' '.join(sorted(set(sys.modules) - before)))"
@@ -231,5 +232,5 @@ def test_what_the_zygote_preimports_leaves_out_what_a_lockstep_agent_never_runs(
     loaded = set(subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split())
     assert "zflock.agent.process" in loaded  # the probe sees the agent's own imports
     unneeded = {"zflock.agent.realtime", "zflock.agent.faults.realtime", "zflock.agent.faults.control", "statistics", "decimal", "tomllib", "subprocess", "pathlib",
-                "urllib.parse"}
+                "urllib.parse", "socket", "importlib.metadata", "typer", "click"}
     assert loaded & unneeded == set()
