@@ -6,12 +6,14 @@ exist. (Which test exercises each line of the guide: its "What is tested where".
 
 from __future__ import annotations
 
+import json
 import queue
 import re
 import shlex
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgpack
@@ -20,9 +22,14 @@ import pytest
 import typer
 import zenoh
 
+from tests.deploy_procs import end_all, log_tail, read_line, spawn
+from tests.support import shortened
 from zflock.agent.transport import zenoh_config
 from zflock.agent.wire import POSE_FEED_KEY, decode_pose_frame
 from zflock.tools.cli import app
+from zflock.tools.launcher import free_port
+from zflock.tools.router import READY_LINE
+from zflock.world.scenario_file import scenario_to_toml
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 GUIDE = (DEPLOY / "README.md").read_text()
@@ -128,3 +135,65 @@ def test_systemd_analyze_verifies_the_unit_where_the_guide_installs_it(tmp_path)
     (tmp_path / "root" / "opt" / "zflock" / "venv" / "bin" / "zflock").unlink()
     gone = verify(tmp_path / "root")
     assert gone.returncode != 0 and "Command /opt/zflock/venv/bin/zflock is not executable" in gone.stderr
+
+
+def zflock(*words: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "zflock.tools.cli", *words], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.processes
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="zflock secure needs the openssl command line tool")
+def test_the_guide_s_base_station_and_robots_run_a_stoppable_formation_over_tls(paper, tmp_path):
+    """The guide's commands in its order, on loopback: ``zflock secure``, the router from
+    its folder, ``zflock world --tracker`` behind TLS, a pose feed with the world's
+    certificate, five ``zflock agent`` processes started as the unit starts one (``--id``,
+    ``--connect``, the client-tls.json5 preset with the robot's files installed as the guide
+    says, ``--mode client``; no motor board), then ``zflock stop`` / ``zflock resume``.
+    Substituted: 127.0.0.1 and a free port for 10.0.0.1:7447, temporary folders for /etc/zflock,
+    ``--out`` for the world's default folder; the simulated pose feed for motion capture."""
+    fleet, port = tmp_path / "fleet", free_port()
+    made = zflock("secure", str(fleet), "--agents", "5", "--address", "127.0.0.1", "--port", str(port))
+    assert made.returncode == 0, made.stderr
+    endpoint = f"tls/127.0.0.1:{port}"
+    preset = (DEPLOY / "client-tls.json5").read_text()
+    robots = []
+    for i in range(1, 6):  # each robot's /etc/zflock, as the guide installs it
+        tls = tmp_path / f"robot-{i}" / "tls"
+        tls.mkdir(parents=True)
+        for source, target in (("ca.pem", "ca.pem"), (f"agent-{i}.pem", "agent.pem"), (f"agent-{i}.key", "agent.key")):
+            shutil.copy(fleet / source, tls / target)
+        (tls / "agent.key").chmod(0o600)
+        robots.append(tmp_path / f"robot-{i}" / "client-tls.json5")
+        robots[-1].write_text(preset.replace("/etc/zflock/tls/", f"{tls}/"))
+    source, out, logs = tmp_path / "scenario.toml", tmp_path / "run", tmp_path / "logs"
+    source.write_text(scenario_to_toml(shortened(paper, 8.0, clock="realtime")))
+    world_tls = ["--connect", endpoint, "--zenoh-config", str(fleet / "world.json5")]
+    procs = []
+    try:
+        procs.append(spawn(["-m", "zflock.tools.cli", "router", "--config", str(fleet / "router.json5")], logs, "router",
+                           stdout=subprocess.PIPE))
+        assert READY_LINE.encode() in read_line(procs[0].stdout, 60.0), log_tail(logs)
+        procs.append(spawn(["-m", "zflock.tools.cli", "world", str(source), "--tracker", *world_tls,
+                            "--out", str(out), "--run-id", "rguide"], logs, "world", stdout=subprocess.PIPE))
+        assert b"world: run rguide" in read_line(procs[1].stdout, 60.0), log_tail(logs)  # its folder claimed
+        procs.append(spawn(["-m", "zflock.tools.cli", "posefeed", "--scenario", str(source), "--run-id", "rguide",
+                            *world_tls], logs, "posefeed"))
+        for i, preset_file in enumerate(robots, 1):
+            procs.append(spawn(["-m", "zflock.tools.cli", "agent", "--id", str(i), "--connect", endpoint,
+                                "--mode", "client", "--zenoh-config", str(preset_file)], logs, f"agent_{i}"))
+        deadline = time.monotonic() + 120.0
+        while not (out / "run.json").exists():  # written when the world starts the run: what `stop` reads
+            assert procs[1].poll() is None and time.monotonic() < deadline, log_tail(logs)
+            time.sleep(0.05)
+        stop = zflock("stop", str(out), *world_tls, "--timeout", "60")  # confirmed once every agent acted
+        resume = zflock("resume", str(out), *world_tls)
+        assert (stop.returncode, resume.returncode) == (0, 0), stop.stderr + resume.stderr + log_tail(logs)
+        assert procs[1].wait(120) == 0, log_tail(logs)
+        assert [p.wait(60) for p in procs[3:]] == [0] * 5, log_tail(logs)
+    finally:
+        end_all(procs)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [e["engaged"] for e in metrics["estop"]["events"]] == [True, False]
+    assert metrics["realtime"]["tracker"]["frames"] > 0
+    errors = np.abs(np.load(out / "series.npz")["distance_errors"]).max(axis=1)
+    assert errors[-1] < 0.5 * errors[0], f"no convergence: {errors[0]:.4f} m -> {errors[-1]:.4f} m"
