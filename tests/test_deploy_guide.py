@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import typer
 import zenoh
+from typer.testing import CliRunner
 
 from tests.deploy_procs import end_all, log_tail, read_line, spawn
 from tests.support import shortened
@@ -44,6 +45,42 @@ def code_lines() -> list[str]:
             lines.append(line[4:])
         previous_blank = True if not line.strip() else (previous_blank if line.startswith("    ") else None)
     return lines
+
+
+def code_block(after: str) -> str:
+    """The indented block that follows the guide's first line containing ``after``."""
+    tail = GUIDE.split(after, 1)[1].split("\n\n", 1)[1]
+    return "\n".join(line[4:] for line in tail.split("\n\n", 1)[0].splitlines()) + "\n"
+
+
+def test_the_guide_s_body_toml_drives_the_wheel_check_it_gives(tmp_path, monkeypatch):
+    """The [body] example and the gpio `zflock wheels` line, on gpiozero's own mock pins."""
+    pytest.importorskip("gpiozero")
+    from gpiozero import Device
+
+    monkeypatch.setenv("GPIOZERO_PIN_FACTORY", "mock")
+    monkeypatch.setenv("GPIOZERO_MOCK_PIN_CLASS", "mockpwmpin")
+    body = tmp_path / "body.toml"
+    body.write_text(code_block("Put the\nmotors in `/etc/zflock/body.toml`:"))
+    (line,) = [ln for ln in code_lines() if ln.startswith("zflock wheels --body gpio")]
+    words = [str(body) if w == "/etc/zflock/body.toml" else w for w in shlex.split(line)[1:]]
+    try:
+        result = CliRunner().invoke(app, words)
+        assert result.exit_code == 0, result.output
+        # forward 0.05 m/s on the gritsbot's 0.016 m wheels: 3.125 rad/s, duty 0.15 + 0.85 * 3.125 / 20
+        assert "PWM duty left +0.283, right +0.283" in result.output.splitlines()[0]
+        # the turns at the default 1 rad/s: 1 * 0.105 / 2 / 0.016 = 3.28125 rad/s a wheel
+        turn = 0.15 + 0.85 * 3.28125 / 20
+        # left wheel: forward pin 17 in the move forward and the right turn, backward pin 18 in
+        # the move back and the left turn
+        for pin in (17, 18):
+            duties = [s.state for s in Device.pin_factory.pin(pin).states]
+            driven = [d for i, d in enumerate(duties) if d and d != duties[i - 1]]
+            np.testing.assert_allclose(driven, [0.2828125, turn])
+            assert duties[-1] == 0
+    finally:
+        Device.pin_factory.close()
+        Device.pin_factory = None
 
 
 def test_the_pose_feed_format_of_the_guide_is_what_the_world_decodes():
