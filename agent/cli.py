@@ -1,6 +1,6 @@
 """``zflock agent`` / ``python -m zflock.agent``: the agent process's command line.
 
-Kept apart from :mod:`zflock.agent.__main__`, which the zygote imports before it forks the
+Kept apart from :mod:`zflock.agent.runner`, which the zygote imports before it forks the
 agents: typer is loaded only by a process that parses a command line, and that process
 replaces itself by the agent once the options are checked (:mod:`zflock.agent.options`).
 """
@@ -102,7 +102,7 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
                   namespace, topic, domain_id, ros2_connect, serial, baud, robot, wheel_radius, axle_length,
                   max_wheel, connect, listen, mode, zenoh_config, no_gossip, parent_pid, faults,
                   best_effort) -> SimpleNamespace:
-    """The options of one agent process, checked (ArgError), as :func:`zflock.agent.__main__.run_process` takes them."""
+    """The options of one agent process, checked (ArgError), as :func:`zflock.agent.runner.run_process` takes them."""
     if (config is None) == (agent_id is None):
         raise ArgError("agent: give exactly one of --config FILE and --id I")
     body_config = body_options(agent_id, body_config, kind=body, key_format=ros2_format, namespace=namespace,
@@ -116,6 +116,7 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
         body=body_config.kind, body_config=body_config, serial=serial, baud=baud, robot=robot, wheel_radius=wheel_radius, axle_length=axle_length,
         max_wheel=max_wheel, connect=connect or [], listen=listen or None, mode=mode, zenoh_config=zenoh_config,
         gossip=not no_gossip, parent_pid=parent_pid, faults=faults, best_effort=best_effort,
+        parse_peak_kb=None,  # the parse's own peak memory, once it hands the options over (agent.options)
     )
 
 

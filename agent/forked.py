@@ -9,7 +9,7 @@ private memory and a fifth of a second of CPU, which the zygote exists to save.
 
 from __future__ import annotations
 
-from zflock.agent.__main__ import run_process
+from zflock.agent.runner import run_process
 from zflock.agent.options import options_from_json
 
 

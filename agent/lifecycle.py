@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import resource
 import signal
 import sys
 import time
@@ -71,18 +70,20 @@ def exit_text(rc: int) -> str:
 
 def process_usage() -> dict:
     """This process's resource use so far: peak and current resident memory of its present
-    image (kB, from /proc/self/status: ``vm_hwm_kb`` starts afresh at an exec), the peak of
-    the process over its whole life (``max_rss_kb``, getrusage: it survives an exec, so it
-    covers a command line parsed before one, see agent.options), its proportional share of
-    resident memory (``pss_kb``: pages shared with other processes, e.g. a zygote's, count
-    divided by their sharers; from /proc/self/smaps_rollup), None where there is no procfs;
-    and CPU seconds of all its threads (``cpu_s``) and of the calling thread alone
+    image (kB, from /proc/self/status; an exec starts them afresh), its proportional share
+    of resident memory (``pss_kb``: pages shared with other processes, e.g. a zygote's,
+    count divided by their sharers; from /proc/self/smaps_rollup), None where there is no
+    procfs; and CPU seconds of all its threads (``cpu_s``) and of the calling thread alone
     (``thread_cpu_s``)."""
     memory = _proc_fields("/proc/self/status", {"VmHWM": "vm_hwm_kb", "VmRSS": "vm_rss_kb"})
-    memory["max_rss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
     memory |= _proc_fields("/proc/self/smaps_rollup", {"Pss": "pss_kb"})
     process, thread = cpu_times()
     return {**memory, "cpu_s": process, "thread_cpu_s": thread}
+
+
+def peak_rss_kb() -> int | None:
+    """The peak resident memory of this process's present image (VmHWM), kB; None without procfs."""
+    return _proc_fields("/proc/self/status", {"VmHWM": "vm_hwm_kb"})["vm_hwm_kb"]
 
 
 def _proc_fields(path: str, fields: dict[str, str]) -> dict:

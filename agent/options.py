@@ -21,6 +21,7 @@ import sys
 from types import SimpleNamespace
 
 from zflock.agent.config import BodyConfig
+from zflock.agent.lifecycle import peak_rss_kb
 
 CHECKED_OPTIONS = "ZFLOCK_AGENT_CHECKED_OPTIONS"
 
@@ -53,6 +54,9 @@ def exec_checked(options: SimpleNamespace) -> None:
     and ``options`` in :data:`CHECKED_OPTIONS`; returns only when that fails (OSError)."""
     for stream in (sys.stdout, sys.stderr):
         stream.flush()
+    # the parse's own peak, which the agent reports: after the exec nothing else keeps it
+    # (getrusage's peak would also count the image this process was forked from)
+    options = SimpleNamespace(**vars(options) | {"parse_peak_kb": peak_rss_kb()})
     handed = json.dumps({"argv": sys.orig_argv[1:], "options": options_json(options)})
     os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], os.environ | {CHECKED_OPTIONS: handed})
 

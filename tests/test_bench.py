@@ -151,12 +151,13 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     assert step["samples"] == 5 * 30
     assert r["realtime_20hz"] == f"{rt['missed_share']:.1%} missed"
     # the standalone agents' memory is produced (not judged: a figure of the machine), from
-    # agents that were processes of their own (no zygote), the process's peak covering its image's
+    # agents that were processes of their own (no zygote), the process's peak covering both
+    # its parse's and its image's
     alone = data["standalone_agents"]
     assert alone["n"] == 5 and r["standalone_agent_peak_rss_mb"] == alone["peak_rss_mb"]["max"]
-    for key in ("peak_rss_mb", "image_peak_rss_mb", "pss_mb"):
+    for key in ("peak_rss_mb", "image_peak_rss_mb", "parse_peak_rss_mb", "pss_mb"):
         assert _positive(alone[key]["median"]) and alone[key]["max"] >= alone[key]["median"], key
-    assert alone["peak_rss_mb"]["max"] >= alone["image_peak_rss_mb"]["max"]
+    assert alone["peak_rss_mb"]["max"] == max(alone["image_peak_rss_mb"]["max"], alone["parse_peak_rss_mb"]["max"])
     logs = runs / "standalone-n5" / "run" / "logs"
     assert len(list(logs.glob("agent_*.out"))) == 5 and not (logs / "zygote.log").exists()
     # the ceiling sends what a real run sends: same sizes per message kind

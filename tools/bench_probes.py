@@ -184,9 +184,9 @@ def standalone_agents(scenario, source: Path, folder: Path) -> dict:
     """A real lockstep run of ``scenario`` whose agents are not forked but started as the
     systemd unit of deploy/ starts one, ``zflock agent`` (here ``python -m zflock.tools.cli
     agent``, the same entry point); each agent's peak resident memory, MB, from the summary
-    it prints while alive: of the process (``peak_rss_mb``, getrusage: the command line's
-    parse before the exec included, agent.options) and of the agent's image alone
-    (``image_peak_rss_mb``, VmHWM), and its PSS."""
+    it prints while alive: of the agent's image (``image_peak_rss_mb``, VmHWM), of its
+    command line's parse before the exec (``parse_peak_rss_mb``, agent.options), the larger
+    of the two (``peak_rss_mb``: the process's), and its PSS."""
     folder.mkdir(parents=True, exist_ok=True)
     wrapper = folder / "python"
     py = shlex.quote(sys.executable)
@@ -201,17 +201,18 @@ def standalone_agents(scenario, source: Path, folder: Path) -> dict:
 
     real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
     usages = [s["usage"] for s in _agent_summaries(folder / "run" / "logs")]
+    if len(usages) != scenario.n or not all(u and u.get("vm_hwm_kb") and u.get("parse_vm_hwm_kb") for u in usages):
+        raise BenchError(f"run {folder}: not every standalone agent reported its image's and its parse's peak")
 
-    def mb(key: str) -> dict:
-        values = [u[key] / 1024.0 for u in usages if u.get(key)]
-        if len(values) != scenario.n:
-            raise BenchError(f"run {folder}: {len(values)} of {scenario.n} standalone agents reported {key}")
+    def mb(values_kb: list[int]) -> dict:
+        values = [v / 1024.0 for v in values_kb]
         return {"median": float(np.median(values)), "max": max(values)}
 
     return {
         "n": scenario.n,
         "command": "zflock agent --config FILE ... (python -m zflock.tools.cli agent)",
-        "peak_rss_mb": mb("max_rss_kb"),
-        "image_peak_rss_mb": mb("vm_hwm_kb"),
-        "pss_mb": mb("pss_kb"),
+        "peak_rss_mb": mb([max(u["vm_hwm_kb"], u["parse_vm_hwm_kb"]) for u in usages]),
+        "image_peak_rss_mb": mb([u["vm_hwm_kb"] for u in usages]),
+        "parse_peak_rss_mb": mb([u["parse_vm_hwm_kb"] for u in usages]),
+        "pss_mb": mb([u["pss_kb"] for u in usages]),
     }

@@ -75,9 +75,10 @@ def _lockstep(result: dict) -> list[str]:
         lines += ["", (
             f"Agent MB: the forked agents' largest peak RSS (VmHWM) and median PSS. Standalone: a run at N = "
             f"{alone['n']} whose agents are `zflock agent` processes of their own, as on a robot; the largest peak "
-            f"RSS of the process, the parse of its command line before the exec included (getrusage), "
-            f"{alone['peak_rss_mb']['max']:.1f} MB (median {alone['peak_rss_mb']['median']:.1f}); of the agent's "
-            f"image alone {alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB."
+            f"RSS of such a process, of its command line's parse before the exec and of the agent's image after it, "
+            f"{alone['peak_rss_mb']['max']:.1f} MB (median {alone['peak_rss_mb']['median']:.1f}); of the parse "
+            f"alone {alone['parse_peak_rss_mb']['max']:.1f} MB, of the image alone "
+            f"{alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB."
         )]
     return lines
 
