@@ -115,6 +115,16 @@ def control_step_cpu(scenario) -> dict:
 # One repetition of each kind
 
 
+def _interpreter(folder: Path, first: str) -> Path:
+    """``folder/python``: a shell script run as the launcher's interpreter that runs the shell
+    line ``first`` (which may exec something else) and otherwise this interpreter."""
+    folder.mkdir(parents=True, exist_ok=True)
+    wrapper = folder / "python"
+    wrapper.write_text(f'#!/bin/sh\n{first}\nexec {shlex.quote(sys.executable)} "$@"\n')
+    wrapper.chmod(0o755)
+    return wrapper
+
+
 def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None) -> dict:
     """Run ``scenario`` for real with one agent's main loop (``run_agent``) under cProfile
     (thread CPU clock); the functions that dominate it, per tick. ``agent`` defaults to the
@@ -124,17 +134,10 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
     if agent is None:
         agent = 1 + max(range(scenario.n), key=lambda i: (len(scenario.neighbours(i)), -i))
 
-    folder.mkdir(parents=True, exist_ok=True)
     stats_path = folder / f"agent_{agent}.prof"
-    wrapper = folder / "python"
     py = shlex.quote(sys.executable)
-    wrapper.write_text(
-        "#!/bin/sh\n"
-        f'case " $* " in *"/agents/agent_{agent}.json "*) '
-        f"exec {py} -m zflock.tools.cpuprof {shlex.quote(str(stats_path))} --within zflock.agent.process:run_agent \"$@\";; esac\n"
-        f'exec {py} "$@"\n'
-    )
-    wrapper.chmod(0o755)
+    wrapper = _interpreter(folder, f'case " $* " in *"/agents/agent_{agent}.json "*) exec {py} -m zflock.tools.cpuprof '
+                                   f'{shlex.quote(str(stats_path))} --within zflock.agent.process:run_agent "$@";; esac')
     # the wrapper is one agent's interpreter: that agent is started by it, not forked
     from zflock.tools.bench import real_once  # the bench's real run, with one agent wrapped
 
@@ -187,16 +190,10 @@ def standalone_agents(scenario, source: Path, folder: Path) -> dict:
     it prints while alive: of the agent's image (``image_peak_rss_mb``, VmHWM), of its
     command line's parse before the exec (``parse_peak_rss_mb``, agent.options), the larger
     of the two (``peak_rss_mb``: the process's), and its PSS."""
-    folder.mkdir(parents=True, exist_ok=True)
-    wrapper = folder / "python"
-    py = shlex.quote(sys.executable)
     # the launcher starts `python -m zflock.agent ARGS` when it forks no agents
-    wrapper.write_text(
-        "#!/bin/sh\n"
-        f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; exec {py} -m zflock.tools.cli agent "$@"; fi\n'
-        f'exec {py} "$@"\n'
-    )
-    wrapper.chmod(0o755)
+    py = shlex.quote(sys.executable)
+    wrapper = _interpreter(folder, f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; '
+                                   f'exec {py} -m zflock.tools.cli agent "$@"; fi')
     from zflock.tools.bench import BenchError, _agent_summaries, real_once
 
     real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
