@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from types import SimpleNamespace
 
 import pytest
 
+from tests.support import tcp_sockets, with_ctrl_c
 from zflock.agent.config import BodyConfig
 from zflock.agent.gpio import MotorWiring
 from zflock.agent.options import CHECKED_OPTIONS, options_from_json, options_json
@@ -63,3 +66,26 @@ def test_options_checked_for_another_command_line_are_refused_in_one_line():
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == (f"error: agent: {CHECKED_OPTIONS} holds the options of another command line "
                            "('-m zflock.agent --id 2'): unset it\n")
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_the_agent_keeps_the_pid_it_was_started_with_and_ends_on_signals_as_before(sig):
+    port = free_port()
+    proc = subprocess.Popen(with_ctrl_c([sys.executable, "-m", "zflock.tools.cli", "agent", "--id", "1",
+                                         "--listen", f"tcp/127.0.0.1:{port}", "--wait", "60"]),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # the agent's own session listens in the process started here: the exec kept its PID
+        deadline = time.monotonic() + 60.0
+        while port not in tcp_sockets(proc.pid)["listen"]:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        assert proc.wait(30) == 128 + sig
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
