@@ -16,6 +16,7 @@ import typer
 from zflock.agent.body import BAUD_RATES, BODIES, ROBOTS
 from zflock.agent.config import CLOCKS, BodyConfig, BodyConfigError, load_body_table, parse_body_table
 from zflock.agent.ros2.keys import FORMATS as ROS2_FORMATS
+from zflock.agent.status import zflock_version
 from zflock.tools.cliargs import (
     ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ZenohConfigOpt, check_agent_id,
     check_positive, check_readable_file, check_serial, new_app,
@@ -117,6 +118,7 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
         max_wheel=max_wheel, connect=connect or [], listen=listen or None, mode=mode, zenoh_config=zenoh_config,
         gossip=not no_gossip, parent_pid=parent_pid, faults=faults, best_effort=best_effort,
         parse_peak_kb=None,  # the parse's own peak memory, once it hands the options over (agent.options)
+        version=zflock_version(),  # looked up here: the agent's process need not import importlib.metadata
     )
 
 

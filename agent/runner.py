@@ -91,7 +91,7 @@ def run_process(args) -> int:
         with zenoh.open(conf) as session:
             name = f"agent {cfg.agent_id}"
             faults = None if fault_plan is None else Faults(fault_plan, cfg.dt, fault_plan.seed)
-            status = serve_process_status(session, cfg.run_id, name, clock)
+            status = serve_process_status(session, cfg.run_id, name, clock, args.version)
             with ZenohTransport(session, reliable=not args.best_effort) as transport:
                 if clock == "lockstep":
                     if args.body_config.kind != "sim":

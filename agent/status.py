@@ -8,13 +8,14 @@ tick from the world's STATUS stream, so the query costs the process nothing whil
 
 from __future__ import annotations
 
-import functools
 import os
 import time
-
-import zenoh
+from typing import TYPE_CHECKING
 
 from zflock.agent.wire import WIRE_VERSION, Codec, Keys
+
+if TYPE_CHECKING:  # the annotations only: the parse of an agent's command line imports this module
+    import zenoh
 
 
 def zflock_version() -> str:
@@ -27,22 +28,19 @@ def zflock_version() -> str:
         return "unknown"
 
 
-def process_identity(run_id: str, role: str, clock: str, started_wall: float) -> dict:
+def process_identity(run_id: str, role: str, clock: str, version: str) -> dict:
     """The body of a process's status reply."""
     # uname's node name is what gethostname(2) returns, without importing socket
     return {"run_id": run_id, "role": role, "host": os.uname().nodename, "pid": os.getpid(),
-            "version": zflock_version(), "wire": WIRE_VERSION, "clock": clock, "started_wall": started_wall}
+            "version": version, "wire": WIRE_VERSION, "clock": clock, "started_wall": time.time()}
 
 
-def serve_process_status(session: zenoh.Session, run_id: str, role: str, clock: str) -> zenoh.Queryable:
-    """Declare this process's status queryable; undeclare it before the session closes. The
-    reply is made at the first query: looking up the version imports importlib.metadata
-    (about 2 MB resident with what it imports), which only a process that is asked pays."""
+def serve_process_status(session: zenoh.Session, run_id: str, role: str, clock: str,
+                         version: str | None = None) -> zenoh.Queryable:
+    """Declare this process's status queryable; undeclare it before the session closes.
+    ``version``: :func:`zflock_version` as whoever parsed this process's command line looked
+    it up (an agent's, agent.cli), so that the process itself need not import
+    importlib.metadata (about 2 MB resident with what it imports); else looked up here."""
     key = Keys(run_id).process_status(role)
-    started = time.time()
-
-    @functools.cache
-    def reply() -> bytes:
-        return Codec(run_id, 1).status(-1, process_identity(run_id, role, clock, started))
-
-    return session.declare_queryable(key, lambda query: query.reply(key, reply()))
+    reply = Codec(run_id, 1).status(-1, process_identity(run_id, role, clock, version or zflock_version()))
+    return session.declare_queryable(key, lambda query: query.reply(key, reply))

@@ -53,6 +53,7 @@ def test_the_parsed_command_line_starts_over_as_the_agent_with_no_parser(entry):
     parse, agent = images(proc.stderr)  # one process, two images: the exec kept the interpreter options
     assert {"typer", "zflock.agent.cli"} <= parse and "zenoh" not in parse and "zflock.agent.runner" not in parse
     assert {"zenoh", "zflock.agent.runner"} <= agent and not agent & set(PARSERS) and "zflock.agent.cli" not in agent
+    assert "importlib.metadata" in parse and "importlib.metadata" not in agent  # the version, looked up once
     said = [ln for ln in proc.stderr.splitlines() if not ln.startswith("import time:")]
     assert proc.returncode == 2
     assert said == [f"agent 1: cannot reach tcp/127.0.0.1:{port} within 1 s (is the router or world running there?)"]

@@ -81,20 +81,20 @@ def test_ps_of_an_endpoint_where_nothing_listens_is_one_error_line():
 
 
 @pytest.mark.processes
-def test_a_process_pays_for_its_version_lookup_only_when_asked():
-    """The status reply is made at the first query: importlib.metadata (and what it imports)
-    stays out of a process nobody asks, e.g. every agent of a run."""
+def test_a_process_given_its_version_serves_it_without_importlib_metadata():
+    """An agent's version is looked up where its command line was parsed (agent.cli):
+    importlib.metadata (and what it imports) stays out of the agent's process."""
     probe = (
         "import sys, zenoh\n"
         "from zflock.agent.status import serve_process_status\n"
         "from zflock.agent.transport import zenoh_config\n"
-        "from zflock.agent.wire import Keys\n"
+        "from zflock.agent.wire import Codec, Keys\n"
         "with zenoh.open(zenoh_config('peer', listen=[], connect=[])) as session:\n"
-        "    status = serve_process_status(session, 'rps', 'agent 1', 'lockstep')\n"
-        "    before = 'importlib.metadata' in sys.modules\n"
-        "    replies = list(session.get(Keys('rps').process_status('agent 1'), timeout=10.0))\n"
+        "    status = serve_process_status(session, 'rps', 'agent 1', 'lockstep', '9.9')\n"
+        "    (reply,) = session.get(Keys('rps').process_status('agent 1'), timeout=10.0)\n"
+        "    _, _, _, body = Codec('rps', 1).decode(reply.ok.payload.to_bytes())\n"
         "    status.undeclare()\n"
-        "print(before, 'importlib.metadata' in sys.modules, len(replies))\n"
+        "print(body['version'], 'importlib.metadata' in sys.modules)\n"
     )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
-    assert (done.returncode, done.stdout.split()) == (0, ["False", "True", "1"]), done.stderr
+    assert (done.returncode, done.stdout.split()) == (0, ["9.9", "False"]), done.stderr
