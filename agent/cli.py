@@ -70,8 +70,8 @@ def agent_command(
     best_effort: Annotated[bool, typer.Option("--best-effort", help="best-effort publishers (lossy UDP links)")] = False,
 ) -> None:
     """One agent: --config FILE (what zflock run starts), or --id I to fetch its share of the run
-    from the world over Zenoh; runs the run and exits when it ends. Once checked, the options
-    go to a parser-free agent process with the same PID (agent.options)."""
+    from the world over Zenoh; runs the run and exits when it ends. Once the options are
+    checked, the process starts over (same PID) without a command-line parser in memory."""
     options = agent_options(**locals())
     from zflock.agent.options import exec_checked
 
