@@ -173,11 +173,10 @@ def _host(row: TableReader, tls: bool) -> Host:
     mode = row.string("mode", "client", MODES)
     if tls and mode == "peer":
         raise row.fail("mode", "peer links would bypass the router's access control: use client with tls")
-    remote = {}
-    for key in ("ssh_host", "venv"):
-        remote[key] = row.string(key) if row.has(key) else None
-        if remote[key] == "":
-            raise row.fail(key, "expected a non-empty string, got ''")
+    remote = {key: row.get(key) for key in ("ssh_host", "venv")}
+    for key, value in remote.items():
+        if value is not None and (not isinstance(value, str) or not value):
+            raise row.fail(key, f"expected a non-empty string, got {value!r}")
     row.reject_unknown()
     return Host(name, address, router, world, agents, mode, **remote)
 
