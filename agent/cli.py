@@ -1,11 +1,13 @@
 """``zflock agent`` / ``python -m zflock.agent``: the agent process's command line.
 
-Kept apart from :mod:`zflock.agent.__main__`, which the zygote imports before it forks the
-agents: typer is loaded only by a process that parses a command line.
+Kept apart from :mod:`zflock.agent.runner`, which the zygote imports before it forks the
+agents: typer is loaded only by a process that parses a command line, and that process
+replaces itself by the agent once the options are checked (:mod:`zflock.agent.options`).
 """
 
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 from typing import Annotated, Literal, Optional
 
@@ -14,6 +16,7 @@ import typer
 from zflock.agent.body import BAUD_RATES, BODIES, ROBOTS
 from zflock.agent.config import CLOCKS, BodyConfig, BodyConfigError, load_body_table, parse_body_table
 from zflock.agent.ros2.keys import FORMATS as ROS2_FORMATS
+from zflock.agent.status import zflock_version
 from zflock.tools.cliargs import (
     ArgError, ConnectOpt, ListenOpt, NoGossipOpt, ParentPidOpt, PeerClientModeOpt, ReliableLinksOpt, ZenohConfigOpt,
     check_agent_id, check_positive, check_readable_file, check_serial, new_app,
@@ -66,13 +69,17 @@ def agent_command(
         "--faults", metavar="FILE", callback=check_readable_file, help="the run's fault plan TOML (with its seed)")] = None,
     best_effort: Annotated[bool, typer.Option("--best-effort", help="best-effort publishers (lossy UDP links)")] = False,
     reliable_links: ReliableLinksOpt = False,
-) -> int:
+) -> None:
     """One agent: --config FILE (what zflock run starts), or --id I to fetch its share of the run
-    from the world over Zenoh; runs the run and exits when it ends."""
+    from the world over Zenoh; runs the run and exits when it ends. Once the options are
+    checked, the process starts over (same PID) without a command-line parser in memory."""
     options = agent_options(**locals())
-    from zflock.agent.__main__ import run_process
+    from zflock.agent.options import exec_checked
 
-    return run_process(options)
+    try:
+        exec_checked(options)
+    except OSError as exc:
+        raise ArgError(f"agent: cannot start {sys.executable}: {exc.strerror}") from None
 
 
 def body_options(agent_id, body_config, **flags) -> BodyConfig:
@@ -97,7 +104,7 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
                   namespace, topic, domain_id, ros2_connect, serial, baud, robot, wheel_radius, axle_length,
                   max_wheel, connect, listen, mode, zenoh_config, no_gossip, parent_pid, faults,
                   best_effort, reliable_links) -> SimpleNamespace:
-    """The options of one agent process, checked (ArgError), as :func:`zflock.agent.__main__.run_process` takes them."""
+    """The options of one agent process, checked (ArgError), as :func:`zflock.agent.runner.run_process` takes them."""
     if (config is None) == (agent_id is None):
         raise ArgError("agent: give exactly one of --config FILE and --id I")
     body_config = body_options(agent_id, body_config, kind=body, key_format=ros2_format, namespace=namespace,
@@ -114,6 +121,8 @@ def agent_options(*, config, agent_id, run_id, wait, clock, watchdog_s, silence_
         max_wheel=max_wheel, connect=connect or [], listen=listen or None, mode=mode, zenoh_config=zenoh_config,
         gossip=not no_gossip, parent_pid=parent_pid, faults=faults, best_effort=best_effort,
         reliable_links=reliable_links,
+        parse_peak_kb=None,  # the parse's own peak memory, once it hands the options over (agent.options)
+        version=zflock_version(),  # looked up here: the agent's process need not import importlib.metadata
     )
 
 

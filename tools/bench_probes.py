@@ -1,6 +1,7 @@
-"""What the benchmark measures inside one process: the control step's and the codec's CPU per
-call (:func:`control_step_cpu`), and one agent's interpreter under cProfile
-(:func:`profile_agent`)."""
+"""What the benchmark measures inside one process or beside a run: the control step's and the
+codec's CPU per call (:func:`control_step_cpu`), one agent's interpreter under cProfile
+(:func:`profile_agent`), and the memory of agents started as a robot starts one
+(:func:`standalone_agents`)."""
 
 from __future__ import annotations
 
@@ -124,6 +125,16 @@ def control_step_cpu(scenario) -> dict:
 # One repetition of each kind
 
 
+def _interpreter(folder: Path, first: str) -> Path:
+    """``folder/python``: a shell script run as the launcher's interpreter that runs the shell
+    line ``first`` (which may exec something else) and otherwise this interpreter."""
+    folder.mkdir(parents=True, exist_ok=True)
+    wrapper = folder / "python"
+    wrapper.write_text(f'#!/bin/sh\n{first}\nexec {shlex.quote(sys.executable)} "$@"\n')
+    wrapper.chmod(0o755)
+    return wrapper
+
+
 def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None) -> dict:
     """Run ``scenario`` for real with one agent's main loop (``run_agent``) under cProfile
     (thread CPU clock); the functions that dominate it, per tick. ``agent`` defaults to the
@@ -133,17 +144,10 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
     if agent is None:
         agent = 1 + max(range(scenario.n), key=lambda i: (len(scenario.neighbours(i)), -i))
 
-    folder.mkdir(parents=True, exist_ok=True)
     stats_path = folder / f"agent_{agent}.prof"
-    wrapper = folder / "python"
     py = shlex.quote(sys.executable)
-    wrapper.write_text(
-        "#!/bin/sh\n"
-        f'case " $* " in *"/agents/agent_{agent}.json "*) '
-        f"exec {py} -m zflock.tools.cpuprof {shlex.quote(str(stats_path))} --within zflock.agent.process:run_agent \"$@\";; esac\n"
-        f'exec {py} "$@"\n'
-    )
-    wrapper.chmod(0o755)
+    wrapper = _interpreter(folder, f'case " $* " in *"/agents/agent_{agent}.json "*) exec {py} -m zflock.tools.cpuprof '
+                                   f'{shlex.quote(str(stats_path))} --within zflock.agent.process:run_agent "$@";; esac')
     # the wrapper is one agent's interpreter: that agent is started by it, not forked
     from zflock.tools.bench import real_once  # the bench's real run, with one agent wrapped
 
@@ -189,5 +193,33 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
     }
 
 
-# --------------------------------------------------------------------------------------
-# The benchmark
+def standalone_agents(scenario, source: Path, folder: Path) -> dict:
+    """A real lockstep run of ``scenario`` whose agents are not forked but started as the
+    systemd unit of deploy/ starts one, ``zflock agent`` (here ``python -m zflock.tools.cli
+    agent``, the same entry point); each agent's peak resident memory, MB, from the summary
+    it prints while alive: of the agent's image (``image_peak_rss_mb``, VmHWM), of its
+    command line's parse before the exec (``parse_peak_rss_mb``, agent.options), the larger
+    of the two (``peak_rss_mb``: the process's), and its PSS."""
+    # the launcher starts `python -m zflock.agent ARGS` when it forks no agents
+    py = shlex.quote(sys.executable)
+    wrapper = _interpreter(folder, f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; '
+                                   f'exec {py} -m zflock.tools.cli agent "$@"; fi')
+    from zflock.tools.bench import BenchError, _agent_summaries, real_once
+
+    real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
+    usages = [s["usage"] for s in _agent_summaries(folder / "run" / "logs")]
+    if len(usages) != scenario.n or not all(u and u.get("vm_hwm_kb") and u.get("parse_vm_hwm_kb") for u in usages):
+        raise BenchError(f"run {folder}: not every standalone agent reported its image's and its parse's peak")
+
+    def mb(values_kb: list[int]) -> dict:
+        values = [v / 1024.0 for v in values_kb]
+        return {"median": float(np.median(values)), "max": max(values)}
+
+    return {
+        "n": scenario.n,
+        "command": "zflock agent --config FILE ... (python -m zflock.tools.cli agent)",
+        "peak_rss_mb": mb([max(u["vm_hwm_kb"], u["parse_vm_hwm_kb"]) for u in usages]),
+        "image_peak_rss_mb": mb([u["vm_hwm_kb"] for u in usages]),
+        "parse_peak_rss_mb": mb([u["parse_vm_hwm_kb"] for u in usages]),
+        "pss_mb": mb([u["pss_kb"] for u in usages]),
+    }
