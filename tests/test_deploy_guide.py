@@ -7,6 +7,7 @@ exist. (Which test exercises each line of the guide: its "What is tested where".
 from __future__ import annotations
 
 import json
+import os
 import queue
 import re
 import shlex
@@ -115,6 +116,40 @@ def test_the_unit_restarts_a_robot_for_the_next_run_and_the_listed_files_exist()
     files = GUIDE.split("## Files", 1)[1].split("\n## ", 1)[0]
     for name in re.findall(r"^\| `([\w@.\-/]+)` \|", files, re.M):
         assert (DEPLOY / name).exists(), name
+
+
+def _copy_of_etc(root: Path, with_gpio: bool) -> None:
+    """The account files of this machine's /etc under ``root``, with or without a gpio group."""
+    (root / "etc" / "default").mkdir(parents=True)
+    for name in ("passwd", "group", "shadow", "gshadow", "login.defs", "default/useradd"):
+        if Path("/etc", name).exists():
+            shutil.copy(Path("/etc", name), root / "etc" / name)
+    for name in ("group", "gshadow"):
+        path = root / "etc" / name
+        if path.exists():
+            path.write_text("".join(l for l in path.read_text().splitlines(True) if not l.startswith("gpio:")))
+    if with_gpio:  # as Raspberry Pi OS ships it
+        subprocess.run(["groupadd", "--prefix", str(root), "gpio"], check=True)
+
+
+@pytest.mark.processes
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("useradd") is None or shutil.which("groupadd") is None,
+                    reason="needs root and the shadow tools (useradd, groupadd)")
+@pytest.mark.parametrize("with_gpio", [True, False], ids=["gpio-group-present", "no-gpio-group"])
+def test_the_guide_s_account_lines_make_the_user_in_dialout_and_gpio(tmp_path, with_gpio):
+    _copy_of_etc(tmp_path, with_gpio)
+    host_accounts = Path("/etc/passwd").read_text(), Path("/etc/group").read_text()
+    lines = [shlex.split(line.split("#")[0]) for line in code_lines()
+             if line.startswith(("sudo groupadd", "sudo useradd"))]
+    assert [words[1] for words in lines] == ["groupadd", "useradd"]
+    for words in lines:
+        done = subprocess.run([*words[1:], "--prefix", str(tmp_path)], capture_output=True, text=True)
+        assert done.returncode == 0, (words, done.stderr)
+    users = {l.split(":")[0] for l in (tmp_path / "etc" / "passwd").read_text().splitlines()}
+    members = {l.split(":")[0]: l.split(":")[3].split(",") for l in (tmp_path / "etc" / "group").read_text().splitlines()}
+    assert "zflock" in users
+    assert "zflock" in members["dialout"] and "zflock" in members["gpio"]
+    assert (Path("/etc/passwd").read_text(), Path("/etc/group").read_text()) == host_accounts
 
 
 @pytest.mark.processes
