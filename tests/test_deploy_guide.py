@@ -209,6 +209,26 @@ def test_systemd_analyze_verifies_the_unit_where_the_guide_installs_it(tmp_path)
     assert gone.returncode != 0 and "Command /opt/zflock/venv/bin/zflock is not executable" in gone.stderr
 
 
+@pytest.mark.processes
+@pytest.mark.skipif(shutil.which("systemctl") is None or not SYSTEM_UNITS.is_dir(),
+                    reason="needs systemctl and the system's units (Debian package systemd)")
+def test_the_guide_s_enable_line_enables_the_robot_s_instance_at_boot(tmp_path):
+    """The guide's ``systemctl enable --now`` on the laid-out root, offline (``--root``): the
+    instance is wanted by multi-user.target. Not proven: ``--now`` and ``daemon-reload``, which
+    need systemd as PID 1."""
+    line = next(l for l in code_lines() if "systemctl enable --now" in l)
+    instance = shlex.split(line.split("enable --now", 1)[1])[0]
+    root = installed_root(tmp_path / "root", (DEPLOY / "zflock-agent@.service").read_text())
+    done = subprocess.run(["systemctl", f"--root={root}", "enable", instance], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    wanted = root / "etc" / "systemd" / "system" / "multi-user.target.wants" / f"{instance}.service"
+    assert wanted.is_symlink() and str(wanted.readlink()) == "/etc/systemd/system/zflock-agent@.service"
+    state = subprocess.run(["systemctl", f"--root={root}", "is-enabled", instance], capture_output=True, text=True,
+                           timeout=60)
+    assert state.stdout.strip() == "enabled"
+
+
 def zflock(*words: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "zflock.tools.cli", *words], capture_output=True, text=True, timeout=120)
 
