@@ -97,13 +97,15 @@ import sys, time, numpy as np, zenoh
 from zflock.agent.transport import zenoh_config
 from zflock.agent.wire import Codec, Command, Estimate, Keys
 endpoint, config, run = sys.argv[1:4]
+wait_s = float(sys.argv[4])  # how long to keep trying to connect
 codec, keys = Codec(run, 1), Keys(run)
 def command(sender, v):
     return codec.command(Command(sender, 0, v, 0.0, 0.0, np.zeros(2), np.zeros((1, 2))))
 def estimate(sender, v):
     return codec.estimate(Estimate(sender, 0, np.full((1, 2), v), np.zeros(2)))
 try:
-    session = zenoh.open(zenoh_config(None if config else "client", connect=[endpoint], config_file=config or None))
+    session = zenoh.open(zenoh_config(None if config else "client", connect=[endpoint], config_file=config or None,
+                                      connect_wait_s=wait_s))
 except zenoh.ZError as exc:
     print("no session:", exc)
     sys.exit(3)
@@ -156,7 +158,9 @@ def test_processes_without_credentials_cannot_publish_what_the_world_or_an_agent
         "plain TCP": (f"tcp/127.0.0.1:{port}", ""),
     }
     for what, (ep, config) in attempts.items():
-        proc = subprocess.run([sys.executable, "-c", INTRUDER, ep, config, "acl"], capture_output=True, text=True, timeout=60)
+        # refused at every try: 3 s of tries (a granted client links in milliseconds here) say as much as 30
+        proc = subprocess.run([sys.executable, "-c", INTRUDER, ep, config, "acl", "3"], capture_output=True, text=True,
+                              timeout=60)
         assert proc.returncode == 3, f"{what}: {proc.stdout} {proc.stderr}"
 
     world, agent1 = Listener(), Listener()
@@ -165,7 +169,7 @@ def test_processes_without_credentials_cannot_publish_what_the_world_or_an_agent
     with zenoh.open(world_conf) as ws, zenoh.open(agent_conf) as as1:
         subs = [ws.declare_subscriber("zflock/acl/cmd/*", world), as1.declare_subscriber("zflock/acl/est/*", agent1)]
         # Agent 2's own certificate, used to forge agent 3's command and estimate.
-        intruder = spawn(["-c", INTRUDER, endpoint, str(files["agent-2"]), "acl"], tmp_path / "logs", "intruder")
+        intruder = spawn(["-c", INTRUDER, endpoint, str(files["agent-2"]), "acl", "60"], tmp_path / "logs", "intruder")
         try:
             # Its permitted messages get through (so the route exists), and a session's
             # messages arrive in order: every forged one was sent before them.
