@@ -10,6 +10,7 @@ import re
 import signal
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -288,8 +289,8 @@ def test_a_killed_launcher_leaves_the_log_flushed(tmp_path):
         kids = children_of(proc.pid)
         proc.kill()
         proc.wait()
-        while any(os.path.exists(f"/proc/{k}") and _not_zombie(k) for k in kids):
-            assert time.monotonic() < deadline + 30, "children outlived the launcher"
+        while survivors := [k for k in kids if os.path.exists(f"/proc/{k}") and _not_zombie(k)]:
+            assert time.monotonic() < deadline + 30, f"children outlived the launcher: {_described(survivors, tmp_path)}"
             time.sleep(0.05)
         size_after_exit = log.stat().st_size
     finally:
@@ -302,6 +303,22 @@ def test_a_killed_launcher_leaves_the_log_flushed(tmp_path):
     assert [r["tick"] for r in records] == list(range(len(records)))
     # the world closed the file on its way out: it ends on a whole record, nothing pending
     assert sum(len(msgpack.packb(r)) for r in records) == len(data) == size_after_exit
+
+
+def _described(pids: list[int], folder) -> str:
+    """Each pid's role, state, where its threads wait, and the tail of its log (for a failure)."""
+    from tests.deploy_procs import log_tail
+    from tests.support import role_of
+
+    lines = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            waits = sorted({Path(t, "wchan").read_text() for t in Path(f"/proc/{pid}/task").iterdir()})
+        except OSError:
+            state, waits = "gone", []
+        lines.append(f"pid {pid} ({role_of(pid)}), state {state}, threads waiting in {waits}")
+    return "; ".join(lines) + "\n" + log_tail(folder / "run" / "logs")
 
 
 def _not_zombie(pid: int) -> bool:
