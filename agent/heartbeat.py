@@ -156,6 +156,11 @@ class Heartbeat:
         if self._thread.is_alive():
             self._thread.join()
 
+    @property
+    def running(self) -> bool:
+        """Whether the thread is beating (started and not stopped)."""
+        return self._thread.is_alive()
+
     def __enter__(self) -> "Heartbeat":
         return self.start()
 

@@ -133,9 +133,17 @@ class ZenohTransport(Transport):
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
 
     def close(self) -> None:
+        """Undeclare everything, each one even when another fails: a queryable left declared
+        keeps a thread that the interpreter waits for at exit. The first failure is raised."""
+        failure = None
         for entity in reversed(self._entities):
-            entity.undeclare()
+            try:
+                entity.undeclare()
+            except Exception as exc:  # e.g. RuntimeError("Already borrowed") from zenoh
+                failure = failure or exc
         self._entities.clear()
+        if failure is not None:
+            raise failure
 
 
 class ZenohChannel(Channel):

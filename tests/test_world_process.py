@@ -9,6 +9,7 @@ from collections import Counter
 
 import pytest
 
+from zflock.agent.heartbeat import Heartbeat
 from zflock.agent.process import AgentError, run_agent
 from zflock.agent.seam import MemoryBus, MemoryTransport
 from zflock.agent.wire import Codec, Keys, Kind
@@ -174,3 +175,64 @@ def test_without_repeats_a_lost_message_is_waited_for_until_the_silence_timeout(
     result, _, _ = _run_in_memory(scenario, run_id, bus, repeats=False, silence_s=1.0)
     assert isinstance(result, WorldError)
     assert re.search(r"tick 3: no command from agents \[2\] within 1 s", str(result))
+
+
+@pytest.mark.parametrize("at", ["readiness", "tick 3"])
+def test_an_exception_through_the_world_stops_its_heartbeat_before_the_transport_closes(at, monkeypatch):
+    """SIGTERM arrives as SystemExit anywhere in the loop: the heartbeat thread must be stopped
+    before the transport undeclares the publisher it beats on (a beat racing the undeclare
+    left a queryable declared, whose thread then kept the process from exiting)."""
+    scenario, _ = lattice_scenario(3, ticks=10)
+    run_id = "rinterrupted"
+    bus = MemoryBus()
+    keys = Keys(run_id)
+    codec = Codec(run_id, scenario.n_estimates)
+    agents = []
+    if at == "tick 3":
+        for i in range(1, scenario.n + 1):
+            t = threading.Thread(target=_agent_until_stopped, args=(scenario, run_id, bus, i), daemon=True)
+            t.start()
+            agents.append(t)
+    world = MemoryTransport(bus)
+    publisher = world.publisher
+
+    def interrupting_publisher(key: str):
+        put = publisher(key)
+        if key != keys.sense(1):
+            return put
+
+        def sense(payload: bytes) -> None:
+            kind, _, tick, _ = codec.decode(payload)
+            if (at == "readiness" and kind is Kind.PROBE) or (kind is Kind.SENSE and tick == 3):
+                raise SystemExit(143)
+            put(payload)
+
+        return sense
+
+    world.publisher = interrupting_publisher
+    beats: list[Heartbeat] = []
+
+    class WorldHeartbeat(Heartbeat):
+        def start(self):
+            beats.append(self)
+            return super().start()
+
+    monkeypatch.setattr("zflock.world.process.Heartbeat", WorldHeartbeat)
+    try:
+        with pytest.raises(SystemExit):
+            run_world(scenario, world, run_id, None, departure_timeout_s=1.0, silence_timeout_s=5.0)
+        assert len(beats) == 1 and not beats[0].running
+    finally:
+        world.close()
+        for t in agents:
+            t.join(timeout=20.0)
+
+
+def _agent_until_stopped(scenario, run_id: str, bus: MemoryBus, i: int) -> None:
+    transport = MemoryTransport(bus)
+    try:
+        run_agent(scenario.agent_config(i, run_id), transport, silence_timeout_s=2.0, world_frozen_s=2.0)
+    except AgentError:
+        pass  # the world went silent: expected here
+    finally:
+        transport.close()

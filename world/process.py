@@ -351,6 +351,11 @@ def run_world(
         failure = record_loss(exc.events, tick)
     except WorldError as exc:
         failure = str(exc)
+    except BaseException:
+        # SIGTERM, Ctrl-C, a Zenoh error: the thread must not beat on while the transport
+        # closes its publishers under it
+        heartbeat.stop()
+        raise
     finally:
         reason = failure or "end of run"
         stop = codec.stop(tick, reason)
