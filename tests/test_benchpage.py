@@ -120,3 +120,13 @@ def test_an_output_path_that_is_a_directory_is_refused_before_the_bench(option, 
     assert done.exit_code == 2
     assert done.output.strip() == f"error: {option}: {tmp_path} is a directory"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_page_holds_the_sweeps_when_the_bench_timed_them(result):
+    assert "## Sweeps" not in bench_markdown(result)
+    result["sweeps"] = [{"sweep": "4x4x2", "runs": 32, "ticks": 3201, "jobs": 2, "batched_s": 2.5,
+                         "batched_runs_per_s": 12.8, "per_agent_runs": 32, "per_agent_s": 40.0,
+                         "per_agent_runs_per_s": 0.8, "speedup": 16.0}]
+    page = bench_markdown(result)
+    assert "## Sweeps: batched engine against the per-agent pool" in page
+    assert "| 4x4x2 | 32 x 3201 | 2 | 12.80 | 0.80 | 32 runs | 16.0x | 2.5 |" in page

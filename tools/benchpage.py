@@ -199,6 +199,25 @@ def _ablation(result: dict) -> list[str]:
     ]
 
 
+def _sweeps(result: dict) -> list[str]:
+    sweeps = result.get("sweeps")
+    if not sweeps:
+        return []
+    rows = [[r["sweep"], f"{r['runs']} x {r['ticks']}", r["jobs"], f"{r['batched_runs_per_s']:.2f}",
+             f"{r['per_agent_runs_per_s']:.2f}", f"{r['per_agent_runs']} runs", f"{r['speedup']:.1f}x",
+             f"{r['batched_s']:.1f}"] for r in sweeps]
+    return [
+        "## Sweeps: batched engine against the per-agent pool",
+        "",
+        "paper-flocking under the grid's estimate-channel faults, both engines on the same worker processes "
+        "and the sweep's own work units; time of computing the runs (no files, no figures). The batched "
+        "engine runs the whole grid, the per-agent pool the runs named, spread over the same grid.",
+        "",
+        *markdown_table(["sweep", "runs x ticks", "workers", "batched runs/s", "per-agent runs/s",
+                         "per-agent measured on", "batched / per-agent", "batched s"], rows),
+    ]
+
+
 def _failed(result: dict) -> list[str]:
     failed = result["failed_runs"]
     if not failed:
@@ -239,6 +258,7 @@ def bench_markdown(result: dict) -> str:
         _realtime(result),
         _large(result),
         _ablation(result),
+        _sweeps(result),
         _cpu(result),
         _codec(result),
         _profile(result),
