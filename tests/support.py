@@ -7,8 +7,13 @@ import itertools
 import os
 import shutil
 import sys
+import threading
 from pathlib import Path
 
+from zflock.agent.process import AgentError, run_agent
+from zflock.agent.seam import MemoryTransport
+from zflock.agent.wire import Keys
+from zflock.world.process import WorldError, run_world
 from zflock.world.scenario import Scenario
 
 # the series a distributed lockstep run must reproduce bit for bit
@@ -173,3 +178,43 @@ def fixed_bench_runs(monkeypatch) -> None:
         "parse_peak_rss_mb": standalone, "pss_mb": standalone})
     monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
     monkeypatch.setattr(bench, "vectorised_once", lambda s: {"ticks_per_s": 5000.0, "wall_s": 0.02})
+
+
+def run_in_memory(scenario, run_id: str, bus, *, repeats: bool = True, delay_command=None, silence_s: float = 10.0):
+    """World and agents of ``scenario`` on ``bus``; ``delay_command(agent, payload)`` runs before
+    each command is put (a slow agent); ``silence_s`` is the world's silence timeout (the
+    agents wait 10 s). Returns (world metrics or its error, agent reports, agent errors)."""
+    reports, errors = {}, []
+
+    def agent(i: int) -> None:
+        transport = MemoryTransport(bus)
+        if delay_command is not None:
+            publisher = transport.publisher
+
+            def slow_publisher(key: str):
+                put = publisher(key)
+                return (lambda payload: (delay_command(i, payload), put(payload))) if key == Keys(run_id).command(i) else put
+
+            transport.publisher = slow_publisher
+        try:
+            reports[i] = run_agent(scenario.agent_config(i, run_id), transport, silence_timeout_s=10.0,
+                                   repeats=repeats)
+        except AgentError as exc:
+            errors.append(str(exc))
+        finally:
+            transport.close()
+
+    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(1, scenario.n + 1)]
+    for t in threads:
+        t.start()
+    world = MemoryTransport(bus)
+    try:
+        result = run_world(scenario, world, run_id, None, departure_timeout_s=10.0, silence_timeout_s=silence_s,
+                           repeats=repeats)
+    except WorldError as exc:
+        result = exc
+    finally:
+        world.close()
+        for t in threads:
+            t.join(timeout=20.0)
+    return result, reports, errors

@@ -18,7 +18,7 @@ import pytest
 
 from zflock.agent.heartbeat import WAKE_SEEN_S, Heartbeat, running_here
 from zflock.agent.inbox import TickInputs, without_lost
-from tests.support import EXACT, pid_of, project_processes, shortened
+from tests.support import EXACT, pid_of, project_processes, run_in_memory, shortened
 from zflock.tools.launcher import launch_run
 from zflock.tools.reference import run_reference
 from zflock.world.scenario import LivenessPolicy
@@ -85,7 +85,7 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
     """An agent whose loop is busy for twice the freeze deadline (its heartbeat thread
     still runs) is not lost: the run ends normally under the strict policy."""
     import zflock.agent.process as agent_process
-    from zflock.agent.seam import MemoryBus, MemoryTransport
+    from zflock.agent.seam import MemoryBus
     from zflock.tools.lattice import lattice_scenario
     import zflock.world.process as world_process
 
@@ -110,27 +110,7 @@ def test_a_busy_agent_is_not_frozen(monkeypatch):
     monkeypatch.setattr(agent_process, "create_agent_step", create_slow_step)
     # every agent is this very process: judge by heartbeats alone
     monkeypatch.setattr(world_process, "running_here", lambda pid: False)
-    bus, run_id, errors = MemoryBus(), "rbusy", []
-
-    def agent(i: int) -> None:
-        transport = MemoryTransport(bus)
-        try:
-            agent_process.run_agent(scenario.agent_config(i, run_id), transport, silence_timeout_s=10.0)
-        except Exception as exc:  # reported below
-            errors.append(exc)
-        finally:
-            transport.close()
-
-    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(1, scenario.n + 1)]
-    for t in threads:
-        t.start()
-    world = MemoryTransport(bus)
-    try:
-        metrics = world_process.run_world(scenario, world, run_id, None, departure_timeout_s=10.0)
-    finally:
-        world.close()
-        for t in threads:
-            t.join(timeout=10.0)
+    metrics, _, errors = run_in_memory(scenario, "rbusy", MemoryBus())
     assert busy == [20] and not errors
     assert metrics["status"] == "ok" and metrics["lost_agents"] == []
 

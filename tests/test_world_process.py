@@ -9,6 +9,8 @@ from collections import Counter
 
 import pytest
 
+from tests.support import run_in_memory
+
 from zflock.agent.heartbeat import Heartbeat
 from zflock.agent.process import AgentError, run_agent
 from zflock.agent.seam import MemoryBus, MemoryTransport
@@ -74,46 +76,6 @@ class _LossyBus(MemoryBus):
         super().deliver(key, payload)
 
 
-def _run_in_memory(scenario, run_id: str, bus: MemoryBus, repeats: bool, delay_command=None, silence_s: float = 10.0):
-    """World and agents of ``scenario`` on ``bus``; ``delay_command(agent, payload)`` runs before
-    each command is put (a slow agent); ``silence_s`` is the world's silence timeout (the
-    agents wait 10 s). Returns (world metrics or its error, agent reports, agent errors)."""
-    reports, errors = {}, []
-
-    def agent(i: int) -> None:
-        transport = MemoryTransport(bus)
-        if delay_command is not None:
-            publisher = transport.publisher
-
-            def slow_publisher(key: str):
-                put = publisher(key)
-                return (lambda payload: (delay_command(i, payload), put(payload))) if key == Keys(run_id).command(i) else put
-
-            transport.publisher = slow_publisher
-        try:
-            reports[i] = run_agent(scenario.agent_config(i, run_id), transport, silence_timeout_s=10.0,
-                                   repeats=repeats)
-        except AgentError as exc:
-            errors.append(str(exc))
-        finally:
-            transport.close()
-
-    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(1, scenario.n + 1)]
-    for t in threads:
-        t.start()
-    world = MemoryTransport(bus)
-    try:
-        result = run_world(scenario, world, run_id, None, departure_timeout_s=10.0, silence_timeout_s=silence_s,
-                           repeats=repeats)
-    except WorldError as exc:
-        result = exc
-    finally:
-        world.close()
-        for t in threads:
-            t.join(timeout=20.0)
-    return result, reports, errors
-
-
 @pytest.mark.parametrize("repeats", [True, False])
 def test_a_slow_agent_is_repeated_to_only_when_links_may_lose(repeats):
     """Agent 3 takes 0.1 s (five first repeat intervals) to put its commands of ticks 2 and 4.
@@ -130,7 +92,7 @@ def test_a_slow_agent_is_repeated_to_only_when_links_may_lose(repeats):
         if agent == 3 and kind is Kind.COMMAND and tick in (2, 4):
             time.sleep(0.1)  # the slowness under test, not a wait for another thread
 
-    metrics, reports, errors = _run_in_memory(scenario, run_id, bus, repeats, delay)
+    metrics, reports, errors = run_in_memory(scenario, run_id, bus, repeats=repeats, delay_command=delay)
     assert not errors, errors
     assert metrics["status"] == "ok" and metrics["ticks"] == scenario.ticks
     assert metrics["lockstep_repeats"] is repeats
@@ -158,7 +120,7 @@ def test_repeats_recover_lost_lockstep_messages():
     j = scenario.agent_config(2, run_id).neighbours[0]
     lose = {(keys.sense(2), Kind.SENSE, 3), (keys.estimate(j), Kind.ESTIMATE, 4), (keys.command(4), Kind.COMMAND, 5)}
     bus = _LossyBus(codec, lose)
-    metrics, reports, errors = _run_in_memory(scenario, run_id, bus, repeats=True)
+    metrics, reports, errors = run_in_memory(scenario, run_id, bus, repeats=True)
     assert sorted(bus.lost) == sorted(lose)
     assert not errors, errors
     assert metrics["status"] == "ok" and metrics["ticks"] == scenario.ticks
@@ -172,7 +134,7 @@ def test_without_repeats_a_lost_message_is_waited_for_until_the_silence_timeout(
     run_id = "rstall"
     keys = Keys(run_id)
     bus = _LossyBus(Codec(run_id, scenario.n_estimates), {(keys.sense(2), Kind.SENSE, 3)})
-    result, _, _ = _run_in_memory(scenario, run_id, bus, repeats=False, silence_s=1.0)
+    result, _, _ = run_in_memory(scenario, run_id, bus, repeats=False, silence_s=1.0)
     assert isinstance(result, WorldError)
     assert re.search(r"tick 3: no command from agents \[2\] within 1 s", str(result))
 
