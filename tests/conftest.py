@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import multiprocessing.util
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -18,6 +19,14 @@ from zflock.world.scenario import Scenario
 from zflock.world.scenario_file import load_scenario
 
 REFUSED_ON_THREADS = pytest.StashKey[list]()
+
+
+def pytest_configure(config):
+    """Ctrl-C reaches the processes the tests start, as from a terminal: a shell that starts
+    the suite in the background (``cmd &``) ignores SIGINT, every child would inherit that, and
+    the tests that end a process with SIGINT would wait for it in vain."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def project_program(args) -> bool:

@@ -135,7 +135,16 @@ def test_a_running_run_is_served_to_a_websocket_client(tmp_path, clock):
         for proc in (view, run):
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
-    assert view.wait(timeout=20) == 0
+        stuck = []
+        for proc in (p for p in (view, run) if p is not None):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # no process outlives the test, also when it fails
+                proc.wait()
+                stuck.append(proc.args)
+        assert not stuck, f"still running 20 s after SIGINT: {stuck}"
+    assert view.returncode == 0
 
     s = _series(folder)
     stamps = np.round(s["t"] * 1e9).astype(np.int64)
