@@ -133,8 +133,8 @@ class ZenohTransport(Transport):
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
 
     def close(self) -> None:
-        """Undeclare everything, each one even when another fails: a queryable left declared
-        keeps a thread that the interpreter waits for at exit. The first failure is raised."""
+        """Undeclare everything, each one even when another fails: a callback subscriber left
+        declared with its session open keeps the process from exiting. The first failure is raised."""
         failure = None
         for entity in reversed(self._entities):
             try:
