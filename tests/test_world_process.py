@@ -139,18 +139,19 @@ def test_without_repeats_a_lost_message_is_waited_for_until_the_silence_timeout(
     assert re.search(r"tick 3: no command from agents \[2\] within 1 s", str(result))
 
 
-@pytest.mark.parametrize("at", ["readiness", "tick 3"])
+@pytest.mark.parametrize("at", ["readiness", "tick 3", "departures"])
 def test_an_exception_through_the_world_stops_its_heartbeat_before_the_transport_closes(at, monkeypatch):
-    """SIGTERM arrives as SystemExit anywhere in the loop: the heartbeat thread must be stopped
-    before the transport undeclares the publisher it beats on (a beat racing the undeclare
-    left a queryable declared, whose thread then kept the process from exiting)."""
+    """SIGTERM arrives as SystemExit anywhere, also while the agents leave: the heartbeat
+    thread must be stopped before the transport undeclares the publisher it beats on (a beat
+    racing the undeclare failed it, the close stopped there, and what stayed declared kept
+    the process from exiting)."""
     scenario, _ = lattice_scenario(3, ticks=10)
     run_id = "rinterrupted"
     bus = MemoryBus()
     keys = Keys(run_id)
     codec = Codec(run_id, scenario.n_estimates)
     agents = []
-    if at == "tick 3":
+    if at != "readiness":
         for i in range(1, scenario.n + 1):
             t = threading.Thread(target=_agent_until_stopped, args=(scenario, run_id, bus, i), daemon=True)
             t.start()
@@ -165,7 +166,7 @@ def test_an_exception_through_the_world_stops_its_heartbeat_before_the_transport
 
         def sense(payload: bytes) -> None:
             kind, _, tick, _ = codec.decode(payload)
-            if (at == "readiness" and kind is Kind.PROBE) or (kind is Kind.SENSE and tick == 3):
+            if (at == "readiness" and kind is Kind.PROBE) or (at == "tick 3" and kind is Kind.SENSE and tick == 3):
                 raise SystemExit(143)
             put(payload)
 
@@ -180,6 +181,11 @@ def test_an_exception_through_the_world_stops_its_heartbeat_before_the_transport
             return super().start()
 
     monkeypatch.setattr("zflock.world.process.Heartbeat", WorldHeartbeat)
+    if at == "departures":
+        def interrupted(*args) -> None:
+            raise SystemExit(143)  # while the world waits for its agents to leave
+
+        monkeypatch.setattr("zflock.world.process._await_departures", interrupted)
     try:
         with pytest.raises(SystemExit):
             run_world(scenario, world, run_id, None, departure_timeout_s=1.0, silence_timeout_s=5.0)

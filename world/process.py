@@ -130,245 +130,247 @@ def run_world(
     send_change = transport.publisher(keys.fault_changes())
     send_reply = transport.publisher(keys.fault_replies())
     heartbeat.start()
-    transport.declare_token(keys.alive_world())
-
-    alive: set[int] = set()
-    losses: list[dict] = []  # what metrics.json records of each loss
-
-    def check_liveness() -> None:
-        events = liveness.check(time.monotonic())
-        if events:
-            for e in events:
-                liveness.forget(e.peer)
-            raise _Lost(events)
-
-    def next_input(timeout: float):
-        """``(source, payload)``: a rare input first, else a command (source: its agent, None
-        for a key of no agent) within ``timeout`` s, shortened for the liveness judge's next
-        look (asked only when nothing is queued: it looks at every agent); None when nothing came."""
-        if not rare.empty():
-            return rare.get()
-        got = commands_in.try_recv() or heartbeat.alarm.receive(
-            commands_in, liveness.wait_limit(timeout, time.monotonic()), rare_waiting)
-        if got is not None:
-            return sender_of.get(got[0]), got[1]
-        return rare.get() if not rare.empty() else None
-
-    def receive(timeout: float):
-        check_liveness()
-        got = next_input(timeout)
-        if got is None:
-            check_liveness()
-            raise _Silence
-        source, payload = got
-        if source is None:
-            rejected["key"] += 1  # a put on a command key of no agent of the run
-            return None
-        if source == TOKEN:
-            key, is_alive = payload
-            agent = Keys.agent_of(key)
-            if agent in lost:
-                return None
-            if is_alive:
-                alive.add(agent)
-                liveness.token(agent, True, time.monotonic())
-            elif agent in alive:
-                alive.discard(agent)
-                liveness.token(agent, False, time.monotonic())
-            return None
-        msg = accept(codec, payload, None if source == CONTROL else source, rejected)
-        if msg is None:
-            return None
-        kind, sender, tick, body = msg
-        if source == CONTROL:
-            if kind is Kind.FAULT_REQUEST:
-                done = live.answered(body[0])
-                if done is not None:  # a repeated request whose reply was lost
-                    send_reply(codec.fault_reply(body[0], done))
-                else:
-                    live.request(body)
-            return None
-        if sender in lost:
-            return None
-        liveness.heard(sender, time.monotonic())  # its data are beats too (it beats only when quiet)
-        return msg
-
-    def record_loss(events: list[LivenessEvent], tick: int) -> str:
-        """Record the losses of agents found at ``tick``; returns the report line."""
-        # silent_s bounds the detection latency: the agent died after its last heartbeat
-        losses.extend({"agent": e.peer, "tick": tick, **e.to_dict()} for e in events)
-        return "; ".join(f"{e.line(f'agent {e.peer}')}: lost at tick {tick}" for e in events)
-
-    announcements: list[bytes] = []  # every AGENT_LOST sent, repeated with the sensing
-
-    def go_on_without(events: list[LivenessEvent], tick: int) -> None:
-        """Policy "continue": the agents of ``events`` are absent from ``tick`` on. Raises
-        WorldError under "abort", or when no agent would be left."""
-        line = record_loss(events, tick)
-        if scenario.liveness.on_agent_loss != "continue" or len(lost) + len(events) >= n:
-            raise WorldError(line)
-        for e in events:
-            j, why = e.peer, e.line(f"agent {e.peer}")
-            lost[j] = tick
-            alive.discard(j)
-            last_estimates[j] = previous[j - 1].estimates if previous else np.zeros((scenario.n_estimates, 2))
-            announcements.append(codec.agent_lost(j, tick, why))
-            for i in agent_ids:
-                if i not in lost:
-                    send_sense[i](announcements[-1])
-            send_sense[j](codec.stop(tick, f"dropped from the run at tick {tick}: {why}"))
-            print(f"world: {why}: lost at tick {tick}: going on without it (held still from tick {tick})", flush=True)
-        send_status(codec.status(tick, {"tick": tick, "ticks": scenario.ticks, "lost_agents": sorted(lost)}))
-
-    last_estimates: dict[int, np.ndarray] = {}
-    previous: list | None = None  # the commands of the last tick done
-
-    start = time.perf_counter()
-    failure = None
-    tick = -1
+    # stopped on every way out (SIGTERM arrives as SystemExit anywhere, also while the agents
+    # leave): the thread must not beat on while the transport closes its publishers under it
     try:
-        # --- readiness ------------------------------------------------------------
-        probe = codec.probe()
+        transport.declare_token(keys.alive_world())
 
-        def take_ready(timeout: float) -> None:
-            try:
-                msg = receive(timeout)
-            except _Silence:
-                return
-            if msg is not None and msg[0] is Kind.READY:
-                ready[msg[1]] = msg[3]
+        alive: set[int] = set()
+        losses: list[dict] = []  # what metrics.json records of each loss
 
-        missing = probe_until_ready(agent_ids, ready, lambda i: send_sense[i](probe), take_ready, Backoff(retry_s),
-                                    time.monotonic() + ready_timeout_s)
-        if missing:
-            raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {missing} never reported READY")
-        ready_s = time.perf_counter() - start
-        ready_at = time.time()  # wall clock: a launcher can tell its own start-up to readiness
+        def check_liveness() -> None:
+            events = liveness.check(time.monotonic())
+            if events:
+                for e in events:
+                    liveness.forget(e.peer)
+                raise _Lost(events)
 
-        # --- lockstep -------------------------------------------------------------
-        loop_start = time.perf_counter()
-        loop_cpu_start = cpu_times()
-        last_status = loop_start
-        # commands[i - 1][tick]: agent i's commands from the one applied last on
-        commands: list[dict[int, object]] = [{} for _ in agent_ids]
-        repeated = 0  # copies of commands already received
+        def next_input(timeout: float):
+            """``(source, payload)``: a rare input first, else a command (source: its agent, None
+            for a key of no agent) within ``timeout`` s, shortened for the liveness judge's next
+            look (asked only when nothing is queued: it looks at every agent); None when nothing came."""
+            if not rare.empty():
+                return rare.get()
+            got = commands_in.try_recv() or heartbeat.alarm.receive(
+                commands_in, liveness.wait_limit(timeout, time.monotonic()), rare_waiting)
+            if got is not None:
+                return sender_of.get(got[0]), got[1]
+            return rare.get() if not rare.empty() else None
 
-        def distribute(from_tick: int, plan_toml: str) -> None:
-            """Send a change to every agent until each has acknowledged it."""
-            change = codec.fault_change(from_tick, plan_toml)
-            acked: set[int] = set()
+        def receive(timeout: float):
+            check_liveness()
+            got = next_input(timeout)
+            if got is None:
+                check_liveness()
+                raise _Silence
+            source, payload = got
+            if source is None:
+                rejected["key"] += 1  # a put on a command key of no agent of the run
+                return None
+            if source == TOKEN:
+                key, is_alive = payload
+                agent = Keys.agent_of(key)
+                if agent in lost:
+                    return None
+                if is_alive:
+                    alive.add(agent)
+                    liveness.token(agent, True, time.monotonic())
+                elif agent in alive:
+                    alive.discard(agent)
+                    liveness.token(agent, False, time.monotonic())
+                return None
+            msg = accept(codec, payload, None if source == CONTROL else source, rejected)
+            if msg is None:
+                return None
+            kind, sender, tick, body = msg
+            if source == CONTROL:
+                if kind is Kind.FAULT_REQUEST:
+                    done = live.answered(body[0])
+                    if done is not None:  # a repeated request whose reply was lost
+                        send_reply(codec.fault_reply(body[0], done))
+                    else:
+                        live.request(body)
+                return None
+            if sender in lost:
+                return None
+            liveness.heard(sender, time.monotonic())  # its data are beats too (it beats only when quiet)
+            return msg
 
-            def take_ack(timeout: float) -> None:
+        def record_loss(events: list[LivenessEvent], tick: int) -> str:
+            """Record the losses of agents found at ``tick``; returns the report line."""
+            # silent_s bounds the detection latency: the agent died after its last heartbeat
+            losses.extend({"agent": e.peer, "tick": tick, **e.to_dict()} for e in events)
+            return "; ".join(f"{e.line(f'agent {e.peer}')}: lost at tick {tick}" for e in events)
+
+        announcements: list[bytes] = []  # every AGENT_LOST sent, repeated with the sensing
+
+        def go_on_without(events: list[LivenessEvent], tick: int) -> None:
+            """Policy "continue": the agents of ``events`` are absent from ``tick`` on. Raises
+            WorldError under "abort", or when no agent would be left."""
+            line = record_loss(events, tick)
+            if scenario.liveness.on_agent_loss != "continue" or len(lost) + len(events) >= n:
+                raise WorldError(line)
+            for e in events:
+                j, why = e.peer, e.line(f"agent {e.peer}")
+                lost[j] = tick
+                alive.discard(j)
+                last_estimates[j] = previous[j - 1].estimates if previous else np.zeros((scenario.n_estimates, 2))
+                announcements.append(codec.agent_lost(j, tick, why))
+                for i in agent_ids:
+                    if i not in lost:
+                        send_sense[i](announcements[-1])
+                send_sense[j](codec.stop(tick, f"dropped from the run at tick {tick}: {why}"))
+                print(f"world: {why}: lost at tick {tick}: going on without it (held still from tick {tick})", flush=True)
+            send_status(codec.status(tick, {"tick": tick, "ticks": scenario.ticks, "lost_agents": sorted(lost)}))
+
+        last_estimates: dict[int, np.ndarray] = {}
+        previous: list | None = None  # the commands of the last tick done
+
+        start = time.perf_counter()
+        failure = None
+        tick = -1
+        try:
+            # --- readiness ------------------------------------------------------------
+            probe = codec.probe()
+
+            def take_ready(timeout: float) -> None:
                 try:
                     msg = receive(timeout)
-                except _Lost as exc:
-                    go_on_without(exc.events, tick)
-                    return
                 except _Silence:
                     return
-                if msg is not None and msg[0] is Kind.FAULT_ACK and msg[2] == from_tick:
-                    acked.add(msg[1])
+                if msg is not None and msg[0] is Kind.READY:
+                    ready[msg[1]] = msg[3]
 
-            if not resend_until(lambda: len(acked | set(lost)) >= n, lambda: send_change(change), take_ack,
-                                Backoff(repeat_s), time.monotonic() + silence_timeout_s):
-                raise WorldError(f"tick {from_tick}: agents {sorted(set(agent_ids) - acked - set(lost))} "
-                                 f"did not acknowledge a fault change within {silence_timeout_s:g} s")
+            missing = probe_until_ready(agent_ids, ready, lambda i: send_sense[i](probe), take_ready, Backoff(retry_s),
+                                        time.monotonic() + ready_timeout_s)
+            if missing:
+                raise WorldError(f"not ready after {ready_timeout_s:g} s: agents {missing} never reported READY")
+            ready_s = time.perf_counter() - start
+            ready_at = time.time()  # wall clock: a launcher can tell its own start-up to readiness
 
-        def waiting_for(tick: int) -> int:
-            """How many agents still in the run have not sent their command of ``tick``."""
-            return sum(tick not in commands[i - 1] for i in agent_ids if i not in lost)
+            # --- lockstep -------------------------------------------------------------
+            loop_start = time.perf_counter()
+            loop_cpu_start = cpu_times()
+            last_status = loop_start
+            # commands[i - 1][tick]: agent i's commands from the one applied last on
+            commands: list[dict[int, object]] = [{} for _ in agent_ids]
+            repeated = 0  # copies of commands already received
 
-        typical_wait = 0.0  # smoothed wall time from a tick's sensing to its last command, s
-        liveness.start(time.monotonic())
-        for tick in range(scenario.ticks):
-            for request in live.due(tick):
-                reply, change = live.decide(request, tick)
-                if change is not None:
-                    distribute(*change)
-                send_reply(codec.fault_reply(request[0], reply))
-            sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick)) if i not in lost}
-            for i, payload in sent.items():
-                send_sense[i](payload)
-            heartbeat.mark()  # every agent still in the run was just sent its sensing
-            now = now_sent = time.monotonic()
-            for i in sent:
-                liveness.expect(i, now)
-            silent_until = time.monotonic() + silence_timeout_s
-            waiting = waiting_for(tick)
-            repeat = Backoff(repeat_s) if repeats else None
-            if repeat is not None:
-                # by the clock (traffic must not defer it), and no sooner than twice the usual
-                # wait: a repeat the agents are merely slow to answer costs each of them CPU
-                repeat.restart(time.monotonic(), max(repeat_s, 2.0 * typical_wait))
-            while waiting:
-                now = time.monotonic()
-                if repeat is not None and repeat.due(now):
-                    for i in agent_ids:
-                        if tick not in commands[i - 1] and i not in lost:
-                            for payload in announcements:
-                                send_sense[i](payload)
-                            send_sense[i](sent[i])
-                    repeat.sent(now)
-                try:
-                    msg = receive(silent_until - now if repeat is None else repeat.wait(now, silent_until))
-                except _Lost as exc:
-                    go_on_without(exc.events, tick)
-                    waiting = waiting_for(tick)
-                    continue
-                except _Silence:
-                    if time.monotonic() >= silent_until:
-                        missing = [i for i in agent_ids if tick not in commands[i - 1] and i not in lost]
-                        raise WorldError(f"tick {tick}: no command from agents {missing} within {silence_timeout_s:g} s")
-                    continue
-                if msg is None:
-                    continue
-                kind, sender, msg_tick, body = msg
-                if kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1] and sender not in lost:
-                    commands[sender - 1][tick] = body
-                    liveness.rest(sender)
-                    waiting -= 1
-                    silent_until = time.monotonic() + silence_timeout_s
-                elif kind is Kind.COMMAND:
-                    repeated += 1  # agents repeat their last command while they wait
-            typical_wait += 0.1 * ((time.monotonic() - now_sent) - typical_wait)
-            ordered = [still_command(i, tick, last_estimates[i]) if i in lost else commands[i - 1][tick]
-                       for i in agent_ids]
-            use = [None if i in lost else seq for i, seq in zip(agent_ids, command_inbox.at(tick))]
-            inputs = world.inputs_of(applied_commands(ordered, use, commands))
-            previous = ordered
-            for i, seq in enumerate(use):
-                commands[i] = {t: c for t, c in commands[i].items() if seq is None or t >= seq}
-            recorder.record(tick, ordered, inputs)
-            world.advance(inputs)
-            now = time.perf_counter()
-            if now - last_status >= status_every_s:
-                status = status_of(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))
-                send_status(codec.status(tick, status | ({"lost_agents": sorted(lost)} if lost else {})))
-                last_status = now
-        loop_s = time.perf_counter() - loop_start
-        loop_cpu = cpu_since(loop_cpu_start)
-    except _Lost as exc:  # before the run ticks, or while the last change is distributed
-        failure = record_loss(exc.events, tick)
-    except WorldError as exc:
-        failure = str(exc)
-    except BaseException:
-        # SIGTERM, Ctrl-C, a Zenoh error: the thread must not beat on while the transport
-        # closes its publishers under it
-        heartbeat.stop()
-        raise
+            def distribute(from_tick: int, plan_toml: str) -> None:
+                """Send a change to every agent until each has acknowledged it."""
+                change = codec.fault_change(from_tick, plan_toml)
+                acked: set[int] = set()
+
+                def take_ack(timeout: float) -> None:
+                    try:
+                        msg = receive(timeout)
+                    except _Lost as exc:
+                        go_on_without(exc.events, tick)
+                        return
+                    except _Silence:
+                        return
+                    if msg is not None and msg[0] is Kind.FAULT_ACK and msg[2] == from_tick:
+                        acked.add(msg[1])
+
+                if not resend_until(lambda: len(acked | set(lost)) >= n, lambda: send_change(change), take_ack,
+                                    Backoff(repeat_s), time.monotonic() + silence_timeout_s):
+                    raise WorldError(f"tick {from_tick}: agents {sorted(set(agent_ids) - acked - set(lost))} "
+                                     f"did not acknowledge a fault change within {silence_timeout_s:g} s")
+
+            def waiting_for(tick: int) -> int:
+                """How many agents still in the run have not sent their command of ``tick``."""
+                return sum(tick not in commands[i - 1] for i in agent_ids if i not in lost)
+
+            typical_wait = 0.0  # smoothed wall time from a tick's sensing to its last command, s
+            liveness.start(time.monotonic())
+            for tick in range(scenario.ticks):
+                for request in live.due(tick):
+                    reply, change = live.decide(request, tick)
+                    if change is not None:
+                        distribute(*change)
+                    send_reply(codec.fault_reply(request[0], reply))
+                sent = {i: codec.sense(sensing) for i, sensing in zip(agent_ids, world.sense_all(tick)) if i not in lost}
+                for i, payload in sent.items():
+                    send_sense[i](payload)
+                heartbeat.mark()  # every agent still in the run was just sent its sensing
+                now = now_sent = time.monotonic()
+                for i in sent:
+                    liveness.expect(i, now)
+                silent_until = time.monotonic() + silence_timeout_s
+                waiting = waiting_for(tick)
+                repeat = Backoff(repeat_s) if repeats else None
+                if repeat is not None:
+                    # by the clock (traffic must not defer it), and no sooner than twice the usual
+                    # wait: a repeat the agents are merely slow to answer costs each of them CPU
+                    repeat.restart(time.monotonic(), max(repeat_s, 2.0 * typical_wait))
+                while waiting:
+                    now = time.monotonic()
+                    if repeat is not None and repeat.due(now):
+                        for i in agent_ids:
+                            if tick not in commands[i - 1] and i not in lost:
+                                for payload in announcements:
+                                    send_sense[i](payload)
+                                send_sense[i](sent[i])
+                        repeat.sent(now)
+                    try:
+                        msg = receive(silent_until - now if repeat is None else repeat.wait(now, silent_until))
+                    except _Lost as exc:
+                        go_on_without(exc.events, tick)
+                        waiting = waiting_for(tick)
+                        continue
+                    except _Silence:
+                        if time.monotonic() >= silent_until:
+                            missing = [i for i in agent_ids if tick not in commands[i - 1] and i not in lost]
+                            raise WorldError(f"tick {tick}: no command from agents {missing} "
+                                             f"within {silence_timeout_s:g} s")
+                        continue
+                    if msg is None:
+                        continue
+                    kind, sender, msg_tick, body = msg
+                    if (kind is Kind.COMMAND and msg_tick == tick and tick not in commands[sender - 1]
+                            and sender not in lost):
+                        commands[sender - 1][tick] = body
+                        liveness.rest(sender)
+                        waiting -= 1
+                        silent_until = time.monotonic() + silence_timeout_s
+                    elif kind is Kind.COMMAND:
+                        repeated += 1  # agents repeat their last command while they wait
+                typical_wait += 0.1 * ((time.monotonic() - now_sent) - typical_wait)
+                ordered = [still_command(i, tick, last_estimates[i]) if i in lost else commands[i - 1][tick]
+                           for i in agent_ids]
+                use = [None if i in lost else seq for i, seq in zip(agent_ids, command_inbox.at(tick))]
+                inputs = world.inputs_of(applied_commands(ordered, use, commands))
+                previous = ordered
+                for i, seq in enumerate(use):
+                    commands[i] = {t: c for t, c in commands[i].items() if seq is None or t >= seq}
+                recorder.record(tick, ordered, inputs)
+                world.advance(inputs)
+                now = time.perf_counter()
+                if now - last_status >= status_every_s:
+                    status = status_of(recorder, tick, scenario.ticks, (tick + 1) / (now - loop_start))
+                    send_status(codec.status(tick, status | ({"lost_agents": sorted(lost)} if lost else {})))
+                    last_status = now
+            loop_s = time.perf_counter() - loop_start
+            loop_cpu = cpu_since(loop_cpu_start)
+        except _Lost as exc:  # before the run ticks, or while the last change is distributed
+            failure = record_loss(exc.events, tick)
+        except WorldError as exc:
+            failure = str(exc)
+        finally:
+            reason = failure or "end of run"
+            stop = codec.stop(tick, reason)
+            for i in agent_ids:
+                send_sense[i](stop)
+            for request in live.pending:
+                why = f"the run ended at tick {tick} before tick {request[3]}"
+                send_reply(codec.fault_reply(request[0], {"error": why}))
+            recorder.close()
+
+        # a lost agent (a frozen one keeps its token for the Zenoh lease) is not waited for
+        alive.difference_update(loss["agent"] for loss in losses)
+        _await_departures(rare, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
     finally:
-        reason = failure or "end of run"
-        stop = codec.stop(tick, reason)
-        for i in agent_ids:
-            send_sense[i](stop)
-        for request in live.pending:
-            send_reply(codec.fault_reply(request[0], {"error": f"the run ended at tick {tick} before tick {request[3]}"}))
-        recorder.close()
-
-    # a lost agent (a frozen one keeps its token for the Zenoh lease) is not waited for
-    alive.difference_update(loss["agent"] for loss in losses)
-    _await_departures(rare, alive, departure_timeout_s, repeat_s, lambda i: send_sense[i](stop))
-    heartbeat.stop()
+        heartbeat.stop()
 
     if failure is not None:
         if recorder.count > 0:
