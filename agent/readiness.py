@@ -5,7 +5,8 @@ put before the subscriber's route exists is lost): the world PROBEs each agent u
 READY, agents send HELLO (and READY once they have heard the world and every neighbour)
 until the run starts, lockstep repeats a tick's messages while it waits, and the end of a
 run repeats STOP until every agent has answered or left. All of them send again at
-intervals that double from a first value up to ``RETRY_CAP_S`` (:class:`Backoff`); the
+intervals that double from a first value up to ``RETRY_CAP_S`` (:class:`Backoff`), but for
+the STOP of a realtime run (``STOP_REPEAT_S``); the
 handshake and the ends of runs drive it with :func:`resend_until`; every world side of the
 handshake (lockstep, realtime, ceiling) is :func:`probe_until_ready`.
 
@@ -23,6 +24,14 @@ from typing import Callable, Container, Iterable
 # cores a fixed 20 ms beat would cost more CPU than the run itself: intervals double up to
 # this, s.
 RETRY_CAP_S = 0.2
+
+# The end of a realtime run is the one repeat that does not back off: the world repeats
+# STOP every STOP_REPEAT_S to each agent whose REPORT it lacks, and an agent that has sent
+# its REPORT leaves once no STOP came for STOP_QUIET_S. A doubling interval would outgrow
+# that quiet after four repeats and the agent would leave with its REPORT lost. Twelve
+# repeats lost in a row (at 30 % loss: 5e-7) are needed to make it leave too early, s.
+STOP_REPEAT_S = 0.02
+STOP_QUIET_S = 12 * STOP_REPEAT_S
 
 
 class Backoff:

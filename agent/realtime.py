@@ -43,7 +43,7 @@ from zflock.agent.estop import EmergencyStop
 from zflock.agent.inbox import Received, accept
 from zflock.agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
 from zflock.agent.process import AgentError
-from zflock.agent.readiness import Backoff, resend_until
+from zflock.agent.readiness import STOP_QUIET_S, Backoff, resend_until
 from zflock.agent.step import create_agent_step, initial_state, outgoing_estimate, rejoined_state
 from zflock.agent.transport import Transport
 from zflock.agent.wire import WORLD_ID, Codec, Estimate, Keys, Kind, Timing
@@ -87,8 +87,7 @@ class RealtimeReport(Received):
 
 
 WORLD_GONE_EXIT_S = 3.0  # the agent leaves when the world's token is gone and it is this long silent
-STOP_QUIET_S = 0.1  # after its REPORT, an agent leaves once the world has not repeated STOP for this long
-REPORT_LINGER_S = 2.0  # ... or after this long in all
+REPORT_LINGER_S = 2.0  # after its REPORT, an agent leaves at the latest after this long
 REJOIN_WAIT_S = 1.0  # a replacement waits at most this long for its neighbours' estimates
 
 

@@ -160,6 +160,26 @@ def test_overruns_while_the_last_measurement_is_held_count_after_the_end():
     assert split_overruns([], 300) == (0, 0)
 
 
+def test_the_world_repeats_stop_steadily_to_an_agent_whose_report_is_missing():
+    """The agent whose REPORT was lost leaves once STOP_QUIET_S passes without a STOP, so
+    the world's STOP must not back off past that quiet: over 0.6 s it is repeated every
+    STOP_REPEAT_S (a doubling interval would have sent 6), and not to an agent heard from."""
+    import threading
+    from types import SimpleNamespace
+
+    from zflock.agent.readiness import STOP_QUIET_S, STOP_REPEAT_S
+    from zflock.world.realtime import _collect_reports
+
+    box = SimpleNamespace(changed=threading.Condition(), reports={1: {}}, alive={1, 2})
+    sent = []
+    started = time.monotonic()
+    _collect_reports(box, [1, 2], lambda i: sent.append((i, time.monotonic())), timeout_s=0.6)
+    assert time.monotonic() - started >= 0.6
+    assert {i for i, _ in sent} == {2}
+    assert len(sent) >= 0.5 * 0.6 / STOP_REPEAT_S  # half the steady count: slack for a loaded machine
+    assert STOP_QUIET_S >= 10 * STOP_REPEAT_S
+
+
 @pytest.mark.processes
 def test_realtime_agents_filter_their_commands_with_the_barrier(paper, tmp_path):
     """The realtime loop runs the same step, filter included: recorded changes, no collision."""

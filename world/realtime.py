@@ -36,7 +36,7 @@ from zflock.agent.faults import run_links
 from zflock.agent.faults.control import WorldFaults
 from zflock.agent.inbox import accept
 from zflock.agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
-from zflock.agent.readiness import Backoff, probe_until_ready, resend_until
+from zflock.agent.readiness import STOP_REPEAT_S, Backoff, probe_until_ready, resend_until
 from zflock.agent.transport import Transport
 from zflock.agent.wire import Codec, Command, Keys, Kind, Timing
 from zflock.world.kinematics import clamp_inputs
@@ -195,12 +195,12 @@ class _Inbox:
             self.changed.wait_for(lambda: not self.alive, timeout_s)
 
 
-def _collect_reports(box: _Inbox, agent_ids, send_stop: Callable[[int], None], retry_s: float,
-                     timeout_s: float) -> None:
+def _collect_reports(box: _Inbox, agent_ids, send_stop: Callable[[int], None], timeout_s: float) -> None:
     """Wait for every agent's REPORT, up to ``timeout_s``, sending STOP again every
-    ``retry_s`` to each agent still present whose REPORT has not come: over a lossy link
-    (best effort, e.g. behind ``zflock proxy``) either can be lost, and an agent that missed
-    STOP would otherwise run on, halted, until it took the world for gone."""
+    ``STOP_REPEAT_S``, steadily, to each agent still present whose REPORT has not come: over
+    a lossy link (best effort, e.g. behind ``zflock proxy``) either can be lost, an agent
+    that missed STOP would otherwise run on, halted, until it took the world for gone, and
+    one whose REPORT was lost waits for the next STOP only ``STOP_QUIET_S``."""
     def missing() -> list[int]:
         with box.changed:
             return [i for i in agent_ids if i not in box.reports and i in box.alive]
@@ -213,7 +213,7 @@ def _collect_reports(box: _Inbox, agent_ids, send_stop: Callable[[int], None], r
         with box.changed:
             box.changed.wait_for(lambda: len(box.reports) == len(agent_ids), timeout)
 
-    backoff = Backoff(retry_s)
+    backoff = Backoff(STOP_REPEAT_S, cap_s=STOP_REPEAT_S)
     backoff.sent(time.monotonic())  # STOP was just sent to all
     resend_until(lambda: not missing(), stop_again, wait, backoff, time.monotonic() + timeout_s)
 
@@ -377,7 +377,7 @@ def run_realtime_world(
             write_results(out, world_scenario, recorder, {"status": "failed", "failure": failure, "clock": "realtime"})
         raise WorldError(failure)
 
-    _collect_reports(box, agent_ids, lambda i: send_sense[i](stop), retry_s, report_timeout_s)
+    _collect_reports(box, agent_ids, lambda i: send_sense[i](stop), report_timeout_s)
     fault_section = faults.ledger(run_links(n, scenario.edges), report_timeout_s) if faults.active else None
     faults.close()
     box.await_departures(departure_timeout_s)
