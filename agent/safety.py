@@ -21,6 +21,7 @@ inside the limits) the filter stops the robot: v = w = 0.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -66,6 +67,25 @@ class Filtered:
     status: int
 
 
+def _rows(barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None) -> tuple[list, list]:
+    """The rows of :func:`barrier_rows` as Python floats: ``([(a_x, a_y), ...], [b, ...])``.
+    A robot has a handful of others in range, and numpy calls on such sizes cost more than
+    the arithmetic (the filter runs every control period, on a Pi too)."""
+    l, gamma, d_b = barrier.projection, barrier.gain, barrier.point_distance
+    d_b_sq, cos, sin = d_b * d_b, math.cos, math.sin
+    a, b = [], []
+    for x, y, phi in proximity.tolist():
+        # q = p~_i - p~_j = l e1 - (p_j - p_i) - l [cos phi, sin phi]
+        qx, qy = l - x - l * cos(phi), -y - l * sin(phi)
+        a.append((-2.0 * qx, -2.0 * qy))
+        b.append(0.5 * gamma * (qx * qx + qy * qy - d_b_sq))
+    if walls is not None:
+        for nx, ny, d in walls.tolist():
+            a.append((-nx, -ny))
+            b.append(gamma * (d + l * nx - 0.5 * d_b))
+    return a, b
+
+
 def barrier_rows(
     barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -86,17 +106,8 @@ def barrier_rows(
     b : (P + W,)
         m^2/s (robot rows) or m/s (wall rows).
     """
-    l, gamma, d_b = barrier.projection, barrier.gain, barrier.point_distance
-    rel, phi = proximity[:, :2], proximity[:, 2]
-    # q = p~_i - p~_j = l e1 - (p_j - p_i) - l [cos phi, sin phi]
-    q = np.stack([l - rel[:, 0] - l * np.cos(phi), -rel[:, 1] - l * np.sin(phi)], axis=-1)
-    h = np.einsum("ij,ij->i", q, q) - d_b * d_b
-    a, b = -2.0 * q, 0.5 * gamma * h
-    if walls is not None and len(walls):
-        normal, d = walls[:, :2], walls[:, 2]
-        h_w = d + l * normal[:, 0] - 0.5 * d_b
-        a, b = np.concatenate([a, -normal]), np.concatenate([b, gamma * h_w])
-    return a, b
+    a, b = _rows(barrier, proximity, walls)
+    return np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float)
 
 
 def nearest_feasible(target: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> np.ndarray | None:
@@ -168,10 +179,12 @@ def create_safety_filter(
             return Filtered(0.0, 0.0, STOPPED)  # a measurement without proximity: not safe to move
         if len(proximity) == 0 and (walls is None or len(walls) == 0):
             return Filtered(v, w, FREE)  # nothing in range
-        a, b = barrier_rows(barrier, proximity, walls)
-        wanted = np.array((v, l * w))
-        if np.all(a @ wanted <= b):
+        a, b = _rows(barrier, proximity, walls)
+        lw = l * w
+        if all(ax * v + ay * lw <= bk for (ax, ay), bk in zip(a, b)):
             return Filtered(v, w, FREE)  # the common case (the law's command is inside its own limits)
+        wanted = np.array((v, lw))
+        a, b = np.array(a, dtype=float), np.array(b, dtype=float)
         x = nearest_feasible(wanted, np.concatenate([a, box_a]), np.concatenate([b, box_b]))
         if x is None:
             return Filtered(0.0, 0.0, STOPPED)

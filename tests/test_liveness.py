@@ -280,9 +280,11 @@ def settled(paper):
     """The paper's flocking scenario started in formation (headings along v0), realtime.
 
     Tolerance 1 cm: on this loaded 2-core machine the sign observer's chatter at 30 Hz
-    keeps realtime edges a few mm off after a disturbance (the run prints the numbers)."""
+    keeps realtime edges a few mm off after a disturbance (the run prints the numbers). 18 s:
+    agent 3, killed at 3 s, was back at 3.6-4.6 s and its formation under 1 cm from 4.3-11.4 s
+    on here (the later it is back, the further the others have moved)."""
     poses = np.column_stack([paper.desired, np.full(paper.n, np.pi / 2)])
-    return shortened(paper, 24.0, tolerance=0.01).with_poses(poses).with_clock("realtime")
+    return shortened(paper, 18.0, tolerance=0.01).with_poses(poses).with_clock("realtime")
 
 
 def _about(events, peer, since):

@@ -3,7 +3,7 @@
 Paper-flocking with robots of 3 cm radius (GRITSbot size, D_s = 6 cm), seeds whose
 unfiltered run brings two robots closer than D_s; paper-target with robots of 10 cm radius
 (with 3 cm robots its jittered start never brings two robots within 17 cm). The unfiltered
-runs are the vectorised reference's (the same laws, tested against the reference). The
+runs of all seeds are one batch of the batched engine (tested equal to the reference). The
 O(dt) margin of docs/safety.md is about 0.5 mm here; MARGIN allows 1 mm.
 """
 
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from zflock.agent.faults import parse_fault_table
+from zflock.tools.batched import run_batch
 from zflock.tools.reference import run_reference
-from zflock.tools.vectorised import run_vectorised
 from zflock.world.scenario_file import load_scenario, parse_scenario, resolve_source
 from zflock.world.signals import ConstantVelocity
 
@@ -56,10 +56,10 @@ def assert_safe(s, series):
 
 @pytest.fixture(scope="module")
 def flocking_runs():
+    pairs = [with_safety("paper-flocking", FLOCKING_SAFETY, seed) for seed in FLOCKING_SEEDS]
+    unfiltered = run_batch([plain for plain, _ in pairs])
     out = {}
-    for seed in FLOCKING_SEEDS:
-        plain, safe = with_safety("paper-flocking", FLOCKING_SAFETY, seed)
-        m_plain, _ = run_vectorised(plain)
+    for seed, (_, safe), (m_plain, _) in zip(FLOCKING_SEEDS, pairs, unfiltered):
         m_safe, r_safe = run_reference(safe, None)
         out[seed] = (safe, m_plain, m_safe, r_safe.series())
     return out
@@ -85,9 +85,9 @@ def test_paper_flocking_with_the_filter_still_converges_on_most_seeds(flocking_r
 
 def test_paper_target_with_the_filter_is_safe_and_intercepts():
     table = "\n[safety]\nrobot_radius = 0.1\nsensing_radius = 0.6\nprojection = 0.01\n"
-    for seed in (0, 1, 13):
-        plain, safe = with_safety("paper-target", table, seed)
-        m_plain, _ = run_vectorised(plain)
+    seeds = (0, 1, 13)
+    pairs = [with_safety("paper-target", table, seed) for seed in seeds]
+    for seed, (_, safe), (m_plain, _) in zip(seeds, pairs, run_batch([plain for plain, _ in pairs])):
         m_safe, rec = run_reference(safe, None)
         assert m_plain["min_pairwise_distance_m"] < 0.2, seed
         assert_safe(safe, rec.series())
@@ -138,7 +138,7 @@ def test_arena_walls_keep_every_robot_inside():
     every centre D_s / 2 = 3 cm below it."""
     table = FLOCKING_SAFETY + "arena = [[-0.4, 0.4], [-0.4, 0.32]]\n"
     plain, safe = with_safety("paper-flocking", table, 9, duration=8.0)
-    m_plain, r_plain = run_vectorised(plain)
+    ((m_plain, r_plain),) = run_batch([plain])
     m_safe, r_safe = run_reference(safe, None)
     highest = [r.series()["poses"][..., 1].max() for r in (r_plain, r_safe)]
     assert highest[0] > 0.32 - 0.03 + 0.03  # without walls a robot's body crosses the wall line

@@ -100,7 +100,9 @@ class WorldModel:
         noise = self.scenario.noise
         seen = proximity(self.poses, safety.sensing_radius, noise, self.noise_rng if noise.active else None)
         near = [None] * len(sensings) if safety.arena is None else walls(self.poses, safety.arena, safety.sensing_radius)
-        return [dataclasses.replace(x, proximity=p, walls=w) for x, p, w in zip(sensings, seen, near)]
+        # positional, as in _sense_exact: a replace() per agent and tick costs more than the rest
+        return [Sensing(x.tick, x.t, x.rel_positions, x.rel_headings, x.compass, x.references, x.reference_rate, p, w)
+                for x, p, w in zip(sensings, seen, near)]
 
     def _sense_exact(self, tick: int, t: float, refs: np.ndarray, rate: np.ndarray | None) -> list[Sensing]:
         """:func:`world.sensing.measure` without noise for every agent at once: the same

@@ -111,13 +111,16 @@ def proximity(
     n = poses.shape[0]
     diff = poses[None, :, :2] - poses[:, None, :2]  # [i, j]: p_j - p_i, world frame
     seen = (np.hypot(diff[..., 0], diff[..., 1]) <= radius) & ~np.eye(n, dtype=bool)
+    # every pair at once, element by element the same arithmetic as to_body per agent
+    heading = poses[:, 2, None]
+    c, s = np.cos(heading), np.sin(heading)
+    every = np.stack([c * diff[..., 0] + s * diff[..., 1], -s * diff[..., 0] + c * diff[..., 1],
+                      wrap_angles(poses[None, :, 2] - heading)], axis=-1)  # [i, j]: what i sees of j
+    if not noise.active:
+        return [every[i, seen[i]] for i in range(n)]
     out = []
-    for i in range(n):
-        others = np.nonzero(seen[i])[0]
-        rel_body = to_body(diff[i, others], poses[i, 2])
-        rel_heading = wrap_angles(poses[others, 2] - poses[i, 2])
-        if noise.active:
-            rel_body, rel_heading = _noisy(rel_body, rel_heading, noise, rng)
+    for i in range(n):  # the draws agent by agent, in robot order
+        rel_body, rel_heading = _noisy(every[i, seen[i], :2], every[i, seen[i], 2], noise, rng)
         out.append(np.column_stack([rel_body, rel_heading]))
     return out
 
