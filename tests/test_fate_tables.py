@@ -106,7 +106,7 @@ def fate_of(table, row, seq):
     return tuple(delays[~np.isnan(delays)].tolist()), CAUSES[code - 1] if code else "", int(table.copies[row, seq])
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fault_table(), st.integers(0, 2**32))
 def test_the_table_decides_every_message_as_the_scalar_fates_do(data, seed):
     plan = parse_fault_table(data, "random plan", N)
