@@ -1,6 +1,7 @@
 """The reference firmware of deploy/firmware on a simulated ATmega328P (simavr), for tests:
 :func:`build_firmware` makes the firmware and the harness, :class:`SimulatedBoard` runs them
-with the board's UART on a pseudo-terminal, and :func:`outputs` reads its motor pins."""
+with the board's UART on a pseudo-terminal, and :func:`outputs` reads its motor pins;
+:func:`build_bootloader` makes an Uno's bootloader, for a board that ``make flash`` uploads to."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import threading
 from pathlib import Path
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "deploy" / "firmware"
+# the Uno's bootloader, as Debian's arduino-core-avr package ships its source
+OPTIBOOT = Path("/usr/share/arduino/hardware/arduino/avr/bootloaders/optiboot/optiboot.c")
 PD7, PB0, PB1, PB2 = 0x80, 0x01, 0x02, 0x04
 COM0A1, COM0B1 = 0x80, 0x20
 
@@ -19,6 +22,31 @@ def avr_tools_missing() -> str:
     if shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").exists():
         return "needs gcc-avr, avr-libc, libsimavr-dev and libsimavrparts1 (Debian packages)"
     return ""
+
+
+def bootloader_missing() -> str:
+    """'' when an Uno's bootloader can be built here and avrdude can upload through it."""
+    if avr_tools_missing() or shutil.which("avrdude") is None or not OPTIBOOT.exists():
+        return "needs avrdude and arduino-core-avr (Debian packages) besides the firmware's"
+    return ""
+
+
+def build_bootloader(out: Path) -> Path:
+    """optiboot for the ATmega328P at 16 MHz and 115200 baud, as the atmega328 target of its
+    Makefile builds it but without the start-up LED flashes: with Debian's avr-gcc 5.4 those
+    make it 532 bytes, past the Uno's 512-byte boot section (the hex the package ships has
+    the same overflow: records past the end of the flash, which the harness refuses).
+    Returns the Intel hex file."""
+    out.mkdir(parents=True, exist_ok=True)
+    elf, hex_ = out / "optiboot_atmega328.elf", out / "optiboot_atmega328.hex"
+    subprocess.run(["avr-gcc", "-Wall", "-Os", "-fno-inline-small-functions", "-fno-split-wide-types", "-mshort-calls",
+                    "-mmcu=atmega328p", "-DF_CPU=16000000L", "-DLED_START_FLASHES=0", "-DBAUD_RATE=115200",
+                    "-Wl,--section-start=.text=0x7e00", "-Wl,--section-start=.version=0x7ffe", "-Wl,--relax",
+                    "-Wl,--gc-sections", "-nostartfiles", "-nostdlib", "-o", str(elf), str(OPTIBOOT)],
+                   check=True, capture_output=True, timeout=120)
+    subprocess.run(["avr-objcopy", "-j", ".text", "-j", ".data", "-j", ".version", "--set-section-flags",
+                    ".version=alloc,load", "-O", "ihex", str(elf), str(hex_)], check=True, capture_output=True, timeout=60)
+    return hex_
 
 
 def build_firmware(out: Path, **defines) -> Path:
@@ -32,10 +60,13 @@ def build_firmware(out: Path, **defines) -> Path:
 
 class SimulatedBoard:
     """The firmware running in the simavr harness; ``states`` are its motor outputs
-    (sim_us, OCR0A, OCR0B, TCCR0A, PORTB, PORTD) after every change."""
+    (sim_us, OCR0A, OCR0B, TCCR0A, PORTB, PORTD) after every change. With ``bootloader``
+    (a hex file) the board's flash holds only that, and it starts in it, waiting for an
+    upload (optiboot: for 1 s)."""
 
-    def __init__(self, build: Path):
-        self.proc = subprocess.Popen([str(build / "zflock_motor_sim"), str(build / "zflock_motor.elf")],
+    def __init__(self, build: Path, bootloader: Path | None = None):
+        image = ["--bootloader", str(bootloader)] if bootloader else [str(build / "zflock_motor.elf")]
+        self.proc = subprocess.Popen([str(build / "zflock_motor_sim"), *image],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         self.states: list[tuple[int, ...]] = []
         self._pty: list[str] = []

@@ -1,13 +1,19 @@
 """The reference firmware (deploy/firmware) built with avr-gcc and run on a simulated
 ATmega328P (simavr, in real time), its UART on a pseudo-terminal that the host's serial body
 drives: PWM duty and direction pins for known commands, the stop after 0.1 s of silence,
-and lines with a bad checksum ignored."""
+and lines with a bad checksum ignored; ``make flash`` uploads it with avrdude through an
+Uno's bootloader."""
 
 from __future__ import annotations
 
+import re
+import subprocess
+from pathlib import Path
+
 import pytest
 
-from tests.avr_board import SimulatedBoard, avr_tools_missing, build_firmware, outputs
+from tests.avr_board import (FIRMWARE, SimulatedBoard, avr_tools_missing, bootloader_missing, build_bootloader,
+                             build_firmware, outputs)
 from zflock.agent.body import GRITSBOT, DiffDriveDriver, SerialLine, format_line, wheel_speeds
 
 TOP_MRAD_S, DEAD_BAND = 20000, 30  # calibration given at build time, as a user would
@@ -71,3 +77,38 @@ def test_a_stop_line_stops_at_once_and_bad_lines_are_ignored(board):
     assert all(not outputs(s)["left_back"] for s in between)
     assert stopped[0] - driving[0] < 90_000
     line.close()
+
+
+def hex_data_bytes(path: Path) -> int:
+    """The bytes of flash an Intel hex file writes (its data records)."""
+    return sum(int(line[1:3], 16) for line in path.read_text().split() if line[7:9] == "00")
+
+
+@pytest.mark.skipif(bool(bootloader_missing()), reason=bootloader_missing())
+def test_make_flash_uploads_through_the_uno_bootloader_and_the_flashed_board_drives(build, tmp_path):
+    """A board with nothing but optiboot in its flash: the guide's ``make flash PORT=...``
+    (avrdude, STK500 through the bootloader) writes and verifies every byte of the firmware,
+    the bootloader starts it, and it obeys the serial body until its own 0.1 s stop (a
+    bootloader that left the watchdog running after its closing watchdog reset would cut
+    that short every 16 ms)."""
+    board = SimulatedBoard(build, bootloader=build_bootloader(tmp_path / "boot"))
+    try:
+        # at once: the bootloader waits 1 s for an upload after the reset
+        flash = subprocess.run(["make", "-C", str(FIRMWARE), "flash", f"PORT={board.path}", f"OUT={build}"],
+                               capture_output=True, text=True, timeout=120)
+        assert flash.returncode == 0, flash.stdout + flash.stderr
+        assert "avr-gcc" not in flash.stdout  # the firmware built by the line before, not rebuilt
+        written = re.search(r"(\d+) bytes of flash verified", flash.stderr)
+        assert written and int(written[1]) == hex_data_bytes(build / "zflock_motor.hex"), flash.stderr
+        board.settled(lambda s: s[3] == 3)  # the firmware has started: Timer0 in fast PWM, wheels off
+        driver = DiffDriveDriver(SerialLine(board.path), GRITSBOT)
+        left, right = driver.set_velocity(0.1, 0.0)
+        want = {"left": expected_duty(left), "right": expected_duty(right),
+                "left_fwd": True, "left_back": False, "right_fwd": True, "right_back": False}
+        driving = board.settled(lambda s: outputs(s) == want)
+        # and it runs on: no reset cuts the drive short of the firmware's own 0.1 s stop
+        stopped = board.settled(lambda s: s[0] > driving[0] and outputs(s)["left"] == 0)
+        assert 99_000 <= stopped[0] - driving[0] <= 101_100
+        driver.line.close()
+    finally:
+        board.close()
