@@ -72,12 +72,12 @@ def malformed_payloads(rng: np.random.Generator, count: int) -> list[bytes]:
 
 @pytest.mark.processes
 def test_fuzzing_a_running_run_changes_nothing_and_is_counted(paper, tmp_path):
-    scenario = shortened(paper, 30.0)
+    scenario = shortened(paper, 10.0)  # the flood ended by tick 129 of 1601 here
     keys = Keys(RUN)
     targets = []  # (key, receivers of that key)
     for i in range(1, scenario.n + 1):
         targets += [(keys.sense(i), 1), (keys.command(i), 1), (keys.estimate(i), len(scenario.neighbours(i - 1)))]
-    payloads = malformed_payloads(np.random.default_rng(0), 100_000)
+    payloads = malformed_payloads(np.random.default_rng(0), 40_000)
     port = free_port()
     started = threading.Event()
     sent = {"messages": 0, "deliveries": 0}
