@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.avr_board import (FIRMWARE, SimulatedBoard, avr_tools_missing, bootloader_missing, build_bootloader,
+from tests.avr_board import (FIRMWARE, OPTIBOOT, SimulatedBoard, avr_tools_missing, bootloader_missing, build_bootloader,
                              build_firmware, outputs)
 from zflock.agent.body import GRITSBOT, DiffDriveDriver, SerialLine, format_line, wheel_speeds
 
@@ -112,3 +112,18 @@ def test_make_flash_uploads_through_the_uno_bootloader_and_the_flashed_board_dri
         driver.line.close()
     finally:
         board.close()
+
+
+def test_a_bootloader_past_the_end_of_the_flash_is_refused(build, tmp_path):
+    """A hex whose records reach past 32 KiB (Debian's packaged optiboot does: 532 bytes from
+    0x7E00) cannot be a 328P's bootloader: one error line, exit 2."""
+    line = ":10800000" + "00" * 16
+    record = line + f"{(-sum(bytes.fromhex(line[1:]))) & 0xFF:02X}"
+    made = tmp_path / "too_long.hex"
+    made.write_text(f"{record}\n:00000001FF\n")
+    packaged = OPTIBOOT.with_name("optiboot_atmega328.hex")
+    for boot in [made] + ([packaged] if packaged.exists() else []):
+        done = subprocess.run([str(build / "zflock_motor_sim"), "--bootloader", str(boot)], capture_output=True,
+                              text=True, timeout=30)
+        assert done.returncode == 2
+        assert done.stderr.strip().splitlines()[-1] == f"error: bootloader {boot}: a record past the end of flash"
