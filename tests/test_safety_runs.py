@@ -8,6 +8,9 @@ O(dt) margin of docs/safety.md is about 0.5 mm here; MARGIN allows 1 mm.
 """
 
 import math
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -54,17 +57,35 @@ def assert_safe(s, series):
     assert nearest[start:].min() >= b.distance - MARGIN, f"seed {s.seed}: {nearest[start:].min():.4f} m < D_s"
 
 
+def _filtered(scenario):
+    metrics, recorder = run_reference(scenario, None)
+    return metrics, recorder.series()
+
+
+def _unfiltered(scenarios):
+    return [metrics for metrics, _ in run_batch(scenarios)]
+
+
+def side_by_side(pairs) -> tuple[list, list]:
+    """For (plain, filtered) scenario pairs: the plain runs' metrics (one batch) and each
+    filtered reference run's (metrics, series), on every core (spawned workers: the test
+    process may hold Zenoh's threads, which a fork would copy mid-flight)."""
+    workers = min(len(pairs) + 1, os.cpu_count() or 1)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        unfiltered = pool.submit(_unfiltered, [plain for plain, _ in pairs])
+        filtered = pool.map(_filtered, [safe for _, safe in pairs])
+        return unfiltered.result(), list(filtered)
+
+
 @pytest.fixture(scope="module")
 def flocking_runs():
     pairs = [with_safety("paper-flocking", FLOCKING_SAFETY, seed) for seed in FLOCKING_SEEDS]
-    unfiltered = run_batch([plain for plain, _ in pairs])
-    out = {}
-    for seed, (_, safe), (m_plain, _) in zip(FLOCKING_SEEDS, pairs, unfiltered):
-        m_safe, r_safe = run_reference(safe, None)
-        out[seed] = (safe, m_plain, m_safe, r_safe.series())
-    return out
+    unfiltered, filtered = side_by_side(pairs)
+    return {seed: (safe, m_plain, m_safe, series)
+            for seed, (_, safe), m_plain, (m_safe, series) in zip(FLOCKING_SEEDS, pairs, unfiltered, filtered)}
 
 
+@pytest.mark.processes
 def test_paper_flocking_seeds_come_too_close_without_the_filter_and_never_with_it(flocking_runs):
     for seed, (s, m_plain, m_safe, series) in flocking_runs.items():
         assert m_plain["min_pairwise_distance_m"] < 0.06, seed
@@ -74,6 +95,7 @@ def test_paper_flocking_seeds_come_too_close_without_the_filter_and_never_with_i
         assert safety["min_pairwise_distance_m"] == pytest.approx(series["min_pairwise_distance"].min())
 
 
+@pytest.mark.processes
 def test_paper_flocking_with_the_filter_still_converges_on_most_seeds(flocking_runs):
     """Final edge errors < 5 mm at 32 s on 8 of the 9 seeds; seed 2 is still converging (the
     filter held the non-edge pair (2, 4) at the barrier for seconds, docs/safety.md)."""
@@ -83,14 +105,15 @@ def test_paper_flocking_with_the_filter_still_converges_on_most_seeds(flocking_r
     assert final[2] < 0.03
 
 
+@pytest.mark.processes
 def test_paper_target_with_the_filter_is_safe_and_intercepts():
     table = "\n[safety]\nrobot_radius = 0.1\nsensing_radius = 0.6\nprojection = 0.01\n"
     seeds = (0, 1, 13)
     pairs = [with_safety("paper-target", table, seed) for seed in seeds]
-    for seed, (_, safe), (m_plain, _) in zip(seeds, pairs, run_batch([plain for plain, _ in pairs])):
-        m_safe, rec = run_reference(safe, None)
+    unfiltered, filtered = side_by_side(pairs)
+    for seed, (_, safe), m_plain, (m_safe, series) in zip(seeds, pairs, unfiltered, filtered):
         assert m_plain["min_pairwise_distance_m"] < 0.2, seed
-        assert_safe(safe, rec.series())
+        assert_safe(safe, series)
         assert m_safe["final_max_abs_distance_error_m"] < 5e-3 and m_safe["target_inside_hull"], seed
 
 
