@@ -15,20 +15,18 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.debian_root import REPO, VENV, copy_in_install, fresh_venv, in_root, root_env
 from tests.deploy_procs import end_all, log_tail, spawn
 from zflock.tools.launcher import free_port
 from zflock.world.scenario_file import load_scenario, scenario_to_toml
 
-REPO = Path(__file__).resolve().parents[1]
 ROOT = Path(os.environ.get("ZFLOCK_ARM64_ROOT", "/var/tmp/zflock-arm64"))
-VENV = "/opt/zflock/venv"
 
 
 def missing() -> str:
@@ -43,40 +41,17 @@ def missing() -> str:
 pytestmark = [pytest.mark.slow, pytest.mark.processes, pytest.mark.skipif(bool(missing()), reason=missing())]
 
 
-HOST_CA = "/etc/ssl/certs/host-ca-certificates.crt"
-
-
-def root_env() -> dict:
-    """A clean environment for the root: nothing of the host's but its trust store (copied
-    in, so that pip there trusts what pip here trusts, e.g. a proxy's CA)."""
-    return {"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PIP_CERT": HOST_CA}
-
-
-def in_root(*command: str, timeout: float = 1800) -> subprocess.CompletedProcess:
-    return subprocess.run(["chroot", str(ROOT), *command], capture_output=True, text=True, timeout=timeout,
-                          env=root_env())
-
-
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> dict:
     """The root, made by deploy/aarch64/make-root.sh, with the project installed as the
     deploy guide says (a venv, pip install of the built wheel, binary wheels only)."""
     subprocess.run(["sh", str(REPO / "deploy" / "aarch64" / "make-root.sh"), str(ROOT)], check=True,
                    capture_output=True, timeout=3600)
-    host_ca = os.environ.get("PIP_CERT") or os.environ.get("SSL_CERT_FILE") or "/etc/ssl/certs/ca-certificates.crt"
-    shutil.copy(host_ca, ROOT / HOST_CA.lstrip("/"))
-    wheels = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO)],
-                   check=True, capture_output=True, timeout=600)
-    (wheel,) = wheels.glob("zflock-*.whl")
-    shutil.copy(wheel, ROOT / "tmp" / wheel.name)
-    shutil.rmtree(ROOT / VENV.lstrip("/"), ignore_errors=True)
-    for step in (["python3", "-m", "venv", VENV],
-                 [f"{VENV}/bin/pip", "install", "--only-binary", ":all:", f"/tmp/{wheel.name}"]):
-        done = in_root(*step)
-        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    listed = in_root(f"{VENV}/bin/pip", "list", "--format", "json")
-    machine = in_root(f"{VENV}/bin/python", "-c", "import platform; print(platform.machine())").stdout.strip()
+    wheel = copy_in_install(ROOT, tmp_path_factory.mktemp("wheel"))
+    fresh_venv(ROOT)
+    in_root(ROOT, f"{VENV}/bin/pip", "install", "--only-binary", ":all:", wheel)
+    listed = in_root(ROOT, f"{VENV}/bin/pip", "list", "--format", "json")
+    machine = in_root(ROOT, f"{VENV}/bin/python", "-c", "import platform; print(platform.machine())").stdout.strip()
     return {"packages": {p["name"]: p["version"] for p in json.loads(listed.stdout)}, "machine": machine}
 
 

@@ -18,7 +18,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,13 +25,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.debian_root import REPO, VENV, copy_in_install, fresh_venv, in_root, root_env
 from tests.deploy_procs import end_all, log_tail, spawn
 from zflock.tools.launcher import free_port
 from zflock.world.scenario_file import load_scenario, scenario_to_toml
 
-REPO = Path(__file__).resolve().parents[1]
 ROOT = Path(os.environ.get("ZFLOCK_SYSTEMD_ROOT", "/var/tmp/zflock-systemd"))
-VENV = "/opt/zflock/venv"
 UNIT = "zflock-agent@robot.service"
 
 
@@ -72,20 +70,6 @@ umount -l /oldroot
 exec /usr/bin/env container=zflock-test /lib/systemd/systemd --system
 """
 
-HOST_CA = "/etc/ssl/certs/host-ca-certificates.crt"
-
-
-def root_env() -> dict:
-    return {"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PIP_CERT": HOST_CA}
-
-
-def in_root(*command: str, timeout: float = 1800) -> subprocess.CompletedProcess:
-    """A command in the root before it boots (the install)."""
-    done = subprocess.run(["chroot", str(ROOT), *command], capture_output=True, text=True, timeout=timeout,
-                          env=root_env())
-    assert done.returncode == 0, f"{command}: {done.stdout[-2000:]}{done.stderr[-2000:]}"
-    return done
-
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> Path:
@@ -95,20 +79,12 @@ def installed(tmp_path_factory) -> Path:
         subprocess.run(["debootstrap", "--variant=minbase",
                         "--include=systemd,systemd-sysv,dbus,python3,python3-venv,ca-certificates", "bookworm",
                         str(ROOT), "http://deb.debian.org/debian"], check=True, capture_output=True, timeout=3600)
-    shutil.copy("/etc/resolv.conf", ROOT / "etc/resolv.conf")
-    host_ca = os.environ.get("PIP_CERT") or os.environ.get("SSL_CERT_FILE") or "/etc/ssl/certs/ca-certificates.crt"
-    shutil.copy(host_ca, ROOT / HOST_CA.lstrip("/"))
-    wheels = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO)],
-                   check=True, capture_output=True, timeout=600)
-    (wheel,) = wheels.glob("zflock-*.whl")
-    shutil.copy(wheel, ROOT / "tmp" / wheel.name)
-    in_root("groupadd", "--force", "--system", "gpio")
+    wheel = copy_in_install(ROOT, tmp_path_factory.mktemp("wheel"))
+    in_root(ROOT, "groupadd", "--force", "--system", "gpio")
     if subprocess.run(["chroot", str(ROOT), "id", "zflock"], capture_output=True).returncode != 0:
-        in_root("useradd", "--system", "--groups", "dialout,gpio", "zflock")
-    shutil.rmtree(ROOT / VENV.lstrip("/"), ignore_errors=True)
-    in_root("python3", "-m", "venv", VENV)
-    in_root(f"{VENV}/bin/pip", "install", "--only-binary", ":all:", f"/tmp/{wheel.name}[pi]")
+        in_root(ROOT, "useradd", "--system", "--groups", "dialout,gpio", "zflock")
+    fresh_venv(ROOT)
+    in_root(ROOT, f"{VENV}/bin/pip", "install", "--only-binary", ":all:", f"{wheel}[pi]")
     etc = ROOT / "etc/zflock"
     (etc / "tls").mkdir(parents=True, exist_ok=True)
     shutil.copy(REPO / "deploy/client-tls.json5", etc)
