@@ -89,6 +89,8 @@ def installed(tmp_path_factory) -> Path:
     (etc / "tls").mkdir(parents=True, exist_ok=True)
     shutil.copy(REPO / "deploy/client-tls.json5", etc)
     shutil.copy(REPO / "deploy/zflock-agent@.service", ROOT / "etc/systemd/system/")
+    # a root kept from an earlier run: its enablement undone, so that this run's enable starts the agent
+    (ROOT / "etc/systemd/system/multi-user.target.wants" / UNIT).unlink(missing_ok=True)
     return etc
 
 
@@ -162,6 +164,7 @@ def test_the_unit_runs_the_agent_sandboxed_and_brings_it_back_for_the_next_run(i
     booted = Booted()
     procs: list[subprocess.Popen] = []
     try:
+        assert booted.systemctl("is-enabled", UNIT, check=False).stdout.strip() == "disabled"
         booted.run("sh", "-c", "systemctl daemon-reload && systemctl enable --now zflock-agent@robot")
         assert booted.systemctl("is-enabled", UNIT).stdout.strip() == "enabled"
         first = booted.show("MainPID", "ActiveState")
