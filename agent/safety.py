@@ -67,10 +67,29 @@ class Filtered:
     status: int
 
 
-def _rows(barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None) -> tuple[list, list]:
-    """The rows of :func:`barrier_rows` as Python floats: ``([(a_x, a_y), ...], [b, ...])``.
-    A robot has a handful of others in range, and numpy calls on such sizes cost more than
-    the arithmetic (the filter runs every control period, on a Pi too)."""
+def barrier_rows(
+    barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None
+) -> tuple[list[tuple[float, float]], list[float]]:
+    """The barrier constraints A x <= b on the point velocity x = [v, l w], body frame.
+
+    On Python floats: a robot has a handful of others in range, and numpy calls on such
+    sizes cost more than the arithmetic (the filter runs every control period, on a Pi too).
+
+    Parameters
+    ----------
+    proximity : (P, 3)
+        Every robot in sensing range: [x m, y m, theta_j - theta_i rad], body frame.
+    walls : (W, 3) or None
+        Every arena wall in range: [n_x, n_y, d], the inward unit normal (body frame) and
+        the signed distance of the robot's centre to the wall, m (positive inside).
+
+    Returns
+    -------
+    a : P + W rows (a_x, a_y)
+        m (robot rows) or 1 (wall rows).
+    b : P + W floats
+        m^2/s (robot rows) or m/s (wall rows).
+    """
     l, gamma, d_b = barrier.projection, barrier.gain, barrier.point_distance
     d_b_sq, cos, sin = d_b * d_b, math.cos, math.sin
     a, b = [], []
@@ -84,30 +103,6 @@ def _rows(barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None) -> 
             a.append((-nx, -ny))
             b.append(gamma * (d + l * nx - 0.5 * d_b))
     return a, b
-
-
-def barrier_rows(
-    barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
-    """The barrier constraints A x <= b on the point velocity x = [v, l w], body frame.
-
-    Parameters
-    ----------
-    proximity : (P, 3)
-        Every robot in sensing range: [x m, y m, theta_j - theta_i rad], body frame.
-    walls : (W, 3) or None
-        Every arena wall in range: [n_x, n_y, d], the inward unit normal (body frame) and
-        the signed distance of the robot's centre to the wall, m (positive inside).
-
-    Returns
-    -------
-    a : (P + W, 2)
-        m (robot rows) or 1 (wall rows).
-    b : (P + W,)
-        m^2/s (robot rows) or m/s (wall rows).
-    """
-    a, b = _rows(barrier, proximity, walls)
-    return np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float)
 
 
 def nearest_feasible(target: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> np.ndarray | None:
@@ -179,7 +174,7 @@ def create_safety_filter(
             return Filtered(0.0, 0.0, STOPPED)  # a measurement without proximity: not safe to move
         if len(proximity) == 0 and (walls is None or len(walls) == 0):
             return Filtered(v, w, FREE)  # nothing in range
-        a, b = _rows(barrier, proximity, walls)
+        a, b = barrier_rows(barrier, proximity, walls)
         lw = l * w
         if all(ax * v + ay * lw <= bk for (ax, ay), bk in zip(a, b)):
             return Filtered(v, w, FREE)  # the common case (the law's command is inside its own limits)

@@ -46,7 +46,7 @@ def test_row_is_the_derivative_of_h_along_the_unicycle():
     dt = 1e-6
     moved = unicycle_step(poses, np.array([[v, w], [0.0, 0.0]]), dt)
     rate = (h_of(moved, BARRIER) - h_of(poses, BARRIER)) / dt
-    np.testing.assert_allclose(-a[0] @ [v, BARRIER.projection * w], rate, rtol=1e-4)
+    np.testing.assert_allclose(-np.asarray(a[0]) @ [v, BARRIER.projection * w], rate, rtol=1e-4)
 
 
 def test_two_halves_make_the_whole_barrier_condition():
