@@ -5,9 +5,11 @@ with the board's UART on a pseudo-terminal, and :func:`outputs` reads its motor 
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import threading
+import time
 from pathlib import Path
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "deploy" / "firmware"
@@ -61,8 +63,8 @@ def build_firmware(out: Path, **defines) -> Path:
 class SimulatedBoard:
     """The firmware running in the simavr harness; ``states`` are its motor outputs
     (sim_us, OCR0A, OCR0B, TCCR0A, PORTB, PORTD) after every change. With ``bootloader``
-    (a hex file) the board's flash holds only that, and it starts in it, waiting for an
-    upload (optiboot: for 1 s)."""
+    (a hex file) the board's flash holds only that, and it is held in reset until
+    :meth:`reset_when_opened`, then waits in the bootloader for an upload (optiboot: 1 s)."""
 
     def __init__(self, build: Path, bootloader: Path | None = None):
         image = ["--bootloader", str(bootloader)] if bootloader else [str(build / "zflock_motor.elf")]
@@ -98,6 +100,28 @@ class SimulatedBoard:
         with self._changed:
             assert self._changed.wait_for(found, timeout=timeout), f"no such state in {self.states[-6:]}"
             return found()
+
+    def reset_when_opened(self, opener: subprocess.Popen, timeout: float = 30.0) -> None:
+        """A bootloader board's reset (the DTR pulse of an Uno's USB port) as soon as
+        ``opener`` or a process it started has the board's terminal open."""
+        deadline = time.monotonic() + timeout
+        while not self._opened_by(opener.pid):
+            assert opener.poll() is None and time.monotonic() < deadline, "the terminal was never opened"
+            time.sleep(0.002)
+        self.proc.stdin.write("reset\n")
+        self.proc.stdin.flush()
+
+    def _opened_by(self, root: int) -> bool:
+        """Whether process ``root`` or one of its descendants holds the terminal open."""
+        pids, found = [root], False
+        while pids and not found:
+            pid = pids.pop()
+            try:
+                found = any(os.readlink(fd) == self.path for fd in Path(f"/proc/{pid}/fd").iterdir())
+                pids += Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+            except OSError:  # the process is gone, or one of its descriptors closed under us
+                continue
+        return found
 
     def close(self) -> None:
         self.proc.stdin.close()

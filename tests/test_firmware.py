@@ -93,9 +93,16 @@ def test_make_flash_uploads_through_the_uno_bootloader_and_the_flashed_board_dri
     that short every 16 ms)."""
     board = SimulatedBoard(build, bootloader=build_bootloader(tmp_path / "boot"))
     try:
-        # at once: the bootloader waits 1 s for an upload after the reset
-        flash = subprocess.run(["make", "-C", str(FIRMWARE), "flash", f"PORT={board.path}", f"OUT={build}"],
-                               capture_output=True, text=True, timeout=120)
+        make = subprocess.Popen(["make", "-C", str(FIRMWARE), "flash", f"PORT={board.path}", f"OUT={build}"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            board.reset_when_opened(make)  # as an Uno resets when avrdude opens its port
+            out, err = make.communicate(timeout=120)
+        finally:
+            if make.poll() is None:
+                make.kill()
+                make.wait()
+        flash = subprocess.CompletedProcess(make.args, make.returncode, out, err)
         assert flash.returncode == 0, flash.stdout + flash.stderr
         assert "avr-gcc" not in flash.stdout  # the firmware built by the line before, not rebuilt
         written = re.search(r"(\d+) bytes of flash verified", flash.stderr)

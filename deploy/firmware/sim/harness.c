@@ -8,9 +8,10 @@
  *
  * The second form is a board as it leaves the factory: empty flash but for a bootloader
  * (an Intel hex file, in the boot section, where an Uno's fuses start it), so that
- * `make flash PORT=PTY` uploads the firmware through it. It starts as after an external
- * reset, which an Uno's host causes by opening the port (DTR); a pseudo-terminal has no
- * DTR, so the upload must begin within the bootloader's wait (optiboot: 1 s) of the start.
+ * `make flash PORT=PTY` uploads the firmware through it. An Uno's host resets it by opening
+ * the port (DTR), and its bootloader then waits (optiboot: 1 s) for an upload; a
+ * pseudo-terminal has no DTR, so this board stays in reset until a line "reset" on stdin
+ * (the host's word that it has opened the port), then starts as after an external reset.
  *
  * Prints "pty PATH" once the terminal exists, then one line whenever the motor outputs
  * change:  "out T_US OCR0A OCR0B TCCR0A PORTB PORTD"  (simulated microseconds, registers
@@ -113,8 +114,12 @@ int main(int argc, char **argv)
 
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
-    if (boot)
+    if (boot) {
+        char word[16];
+        if (fgets(word, sizeof word, stdin) == NULL || strcmp(word, "reset\n") != 0)
+            return 0; /* stdin closed (or not the word) before the reset: ended */
         avr->data[REG_MCUSR] = EXTRF; /* the bootloader waits for an upload after this reset only */
+    }
     start = wall_ns();
     while (!stop) {
         int state = avr_run(avr);
