@@ -32,11 +32,9 @@ from collections import Counter
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
-import numpy as np
-
 from zflock.agent.config import AgentConfig
 from zflock.agent.faults import WORLD, Faults, HoldLast
-from zflock.agent.messages import Command, Estimate, Sensing
+from zflock.agent.messages import Array, Command, Estimate, Sensing, as_list
 from zflock.agent.wire import Codec, WireError
 
 
@@ -91,10 +89,10 @@ class TickInputs:
 
     sense: int
     estimates: tuple[int | None, ...]
-    ages: np.ndarray
-    observed: np.ndarray | None
+    ages: list[int]
+    observed: list[bool] | None
     frozen: bool
-    present: np.ndarray | None = None
+    present: list[bool] | None = None
 
 
 class AgentInbox:
@@ -105,31 +103,30 @@ class AgentInbox:
         self.faults = faults
         self._sense = HoldLast(faults.link("sense", WORLD, cfg.agent_id))
         self._est = [HoldLast(faults.link("est", j, cfg.agent_id)) for j in cfg.neighbours]
-        self._zero_ages = np.zeros(len(cfg.neighbours), dtype=int)
+        self._zero_ages = [0] * len(cfg.neighbours)
 
     def at(self, tick: int) -> TickInputs:
         if not self.faults.active:  # everything on time: the messages of this tick
             return TickInputs(tick, (tick,) * len(self._est), self._zero_ages, None, False)
         seqs = tuple(h.at(tick) for h in self._est)
-        ages = np.array([-1 if s is None else tick - s for s in seqs], dtype=int)
+        ages = [-1 if s is None else tick - s for s in seqs]
         max_age = self.faults.max_age_ticks(tick)
-        fresh = (ages >= 0) if max_age is None else (ages >= 0) & (ages <= max_age)
+        fresh = [a >= 0 for a in ages] if max_age is None else [0 <= a <= max_age for a in ages]
         return TickInputs(
             sense=self._sense.at(tick),
             estimates=seqs,
             ages=ages,
-            observed=None if fresh.all() else fresh,
+            observed=None if all(fresh) else fresh,
             frozen=self.faults.frozen(self.cfg.agent_id, tick),
         )
 
 
-def neighbour_arrays(cfg: AgentConfig, messages: list[Estimate | None]) -> tuple[np.ndarray, np.ndarray]:
-    """``(estimates (m, K, 2), velocities (m, 2))`` of the held neighbour messages; zeros
-    where nothing was delivered yet (those rows are outside the observer sum)."""
-    k = cfg.n_estimates
-    # np.array of equal-shaped arrays stacks them as np.stack does, at half the cost
-    est = np.array([np.zeros((k, 2)) if m is None else m.estimates for m in messages], dtype=float)
-    vel = np.array([np.zeros(2) if m is None else m.velocity for m in messages], dtype=float)
+def neighbour_arrays(cfg: AgentConfig, messages: list[Estimate | None]) -> tuple[list, list]:
+    """``(estimates (m, K, 2), velocities (m, 2))`` of the held neighbour messages, as lists;
+    zeros where nothing was delivered yet (those rows are outside the observer sum)."""
+    zeros = [(0.0, 0.0)] * cfg.n_estimates
+    est = [zeros if m is None else as_list(m.estimates) for m in messages]
+    vel = [(0.0, 0.0) if m is None else as_list(m.velocity) for m in messages]
     return est, vel
 
 
@@ -149,9 +146,9 @@ def frozen_beat(
     return est, replace(command, tick=tick)
 
 
-def still_command(sender: int, tick: int, estimates: np.ndarray) -> Command:
+def still_command(sender: int, tick: int, estimates: Array) -> Command:
     """(v, w) = (0, 0): what the world applies before an agent's first delivered command."""
-    return Command(sender=sender, tick=tick, v=0.0, w=0.0, theta_tilde=0.0, u=np.zeros(2), estimates=estimates)
+    return Command(sender=sender, tick=tick, v=0.0, w=0.0, theta_tilde=0.0, u=(0.0, 0.0), estimates=estimates)
 
 
 class CommandInbox:
@@ -190,9 +187,9 @@ def without_lost(use: TickInputs, neighbours: tuple[int, ...], absent: dict[int,
     if not gone:
         return use
     seqs = list(use.estimates)
-    observed = np.ones(len(neighbours), dtype=bool) if use.observed is None else use.observed.copy()
-    present = np.ones(len(neighbours), dtype=bool)
-    ages = use.ages.copy()
+    observed = [True] * len(neighbours) if use.observed is None else list(use.observed)
+    present = [True] * len(neighbours)
+    ages = list(use.ages)
     for k in gone:
         seqs[k] = None
         observed[k] = present[k] = False

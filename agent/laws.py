@@ -1,16 +1,18 @@
 """Pure control laws of the paper: formation gradient, heading control, observers.
 
 Every function here is a function of arrays and frozen dataclasses only: no clock, no
-session, no hidden state. All vectors of one call are expressed in one common frame (the
+session, no hidden state. The module imports no numpy (the agent process holds none): the
+array laws take numpy arrays and use only their methods; the scalar ones take floats. All vectors of one call are expressed in one common frame (the
 agent's working frame), so the laws never need to know which frame that is.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 OBSERVER_KINDS = ("sign", "unit", "boundary")
 THETA_D_RATE_MODES = ("paper", "backward")
@@ -21,10 +23,10 @@ def wrap_angle(angle: float) -> float:
     return angle - 2.0 * math.pi * math.ceil((angle - math.pi) / (2.0 * math.pi))
 
 
-def rotation(angle: float) -> np.ndarray:
-    """Rotation matrix Rot(angle), shape (2, 2)."""
+def rotation(angle: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Rotation matrix Rot(angle), (2, 2) as rows."""
     c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s], [s, c]])
+    return (c, -s), (s, c)
 
 
 def squared_distance_errors(p_ij: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -42,7 +44,7 @@ def squared_distance_errors(p_ij: np.ndarray, d: np.ndarray) -> np.ndarray:
     z : (m,)
         m^2.
     """
-    return np.einsum("ij,ij->i", p_ij, p_ij) - d * d
+    return (p_ij * p_ij).sum(axis=1) - d * d
 
 
 def formation_term(p_ij: np.ndarray, z: np.ndarray, k_a: float) -> np.ndarray:
@@ -73,7 +75,7 @@ def formation_term_rate(
     (2,) m/s^2.
     """
     rel_vel = own_velocity[None, :] - neighbour_velocities
-    along = np.einsum("ij,ij->i", p_ij, rel_vel)
+    along = (p_ij * rel_vel).sum(axis=1)
     return -k_a * (z @ rel_vel + 2.0 * (along @ p_ij))
 
 

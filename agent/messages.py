@@ -3,13 +3,25 @@
 The pure control step, the bodies and the world's model work with these; they import
 neither the codec (msgpack) nor the transport (zenoh). :mod:`zflock.agent.wire` turns them
 into bytes and back.
+
+Vectors and matrices are *array fields*: numpy arrays where the world computed them, and
+lists (rows as tuples) where an agent did or where :mod:`zflock.agent.wire` decoded them.
+An agent process holds no numpy, which is most of a standalone agent's memory
+(docs/limitations.md); :func:`as_list` reads either form.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Sequence
 
-import numpy as np
+Array = Sequence[Any]  # a numpy array, or a list of floats or of rows of floats
+
+
+def as_list(values: Array) -> list:
+    """An array field as Python floats: a numpy array's ``tolist()``, a list as it is (a
+    tuple as a list). Rows stay rows."""
+    return values if type(values) is list else (list(values) if type(values) is tuple else values.tolist())
 
 
 @dataclass(frozen=True)
@@ -39,13 +51,13 @@ class Sensing:
 
     tick: int
     t: float
-    rel_positions: np.ndarray
-    rel_headings: np.ndarray
+    rel_positions: Array
+    rel_headings: Array
     compass: float | None = None
-    references: np.ndarray | None = None
-    reference_rate: np.ndarray | None = None
-    proximity: np.ndarray | None = None
-    walls: np.ndarray | None = None
+    references: Array | None = None
+    reference_rate: Array | None = None
+    proximity: Array | None = None
+    walls: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -65,8 +77,8 @@ class Estimate:
 
     sender: int
     tick: int
-    estimates: np.ndarray
-    velocity: np.ndarray
+    estimates: Array
+    velocity: Array
 
 
 @dataclass(frozen=True)
@@ -92,9 +104,9 @@ class Command:
     v: float
     w: float
     theta_tilde: float
-    u: np.ndarray
-    estimates: np.ndarray
-    nominal: np.ndarray | None = None
+    u: Array
+    estimates: Array
+    nominal: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -120,12 +132,12 @@ class Timing:
     """
 
     sender: int
-    steps: np.ndarray
-    period_s: np.ndarray
-    late_s: np.ndarray
-    compute_s: np.ndarray
-    sensing_tick: np.ndarray
-    neighbour_age_ticks: np.ndarray
+    steps: Array
+    period_s: Array
+    late_s: Array
+    compute_s: Array
+    sensing_tick: Array
+    neighbour_age_ticks: Array
 
 
 @dataclass(frozen=True)
@@ -147,4 +159,4 @@ class PoseFrame:
     seq: int
     t: float
     ids: tuple[int, ...]
-    poses: np.ndarray
+    poses: Array

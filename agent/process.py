@@ -22,8 +22,6 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from zflock.agent.config import AgentConfig
 from zflock.agent.faults import FaultPlanError, Faults, apply_change
 from zflock.agent.heartbeat import CHECK_EVERY_S, GONE_AFTER_S, Heartbeat
@@ -173,7 +171,7 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
     world_seen = False
     absent: dict[int, int] = {}  # agent -> the first tick it is absent from (AGENT_LOST)
     tick = -1
-    last_estimates = np.asarray(cfg.initial_estimates, dtype=float)
+    last_estimates = list(cfg.initial_estimates)
 
     def check_world() -> None:
         events = liveness.check(time.monotonic())

@@ -35,12 +35,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
-
 from zflock.agent.body import Body
 from zflock.agent.config import AgentConfig
 from zflock.agent.estop import EmergencyStop
-from zflock.agent.inbox import Received, accept
+from zflock.agent.inbox import Received, accept, neighbour_arrays
 from zflock.agent.liveness import CRASH_SILENCE_PERIODS, PeerWatch
 from zflock.agent.process import AgentError
 from zflock.agent.readiness import STOP_QUIET_S, Backoff, resend_until
@@ -69,12 +67,12 @@ class _TimingBatch:
         self.rows = []
         return Timing(
             self.sender,
-            np.array(steps),
-            np.array(period),
-            np.array(late),
-            np.array(compute),
-            np.array(ticks),
-            np.array(ages, dtype=int).reshape(len(steps), self.m),
+            list(steps),
+            list(period),
+            list(late),
+            list(compute),
+            list(ticks),
+            [list(a) for a in ages],
         )
 
 
@@ -351,7 +349,7 @@ def run_realtime_agent(
                 raise AgentError(box.failure)
             if report.stop_reason:
                 break
-            present = np.array([not box.neighbours.lost(j) for j in neighbours], dtype=bool)
+            present = [not box.neighbours.lost(j) for j in neighbours]
             received = [box.estimates.get(j) for j in neighbours]
             world_lost = box.world.lost(WORLD_ID)
         engaged, samples = estop.state()
@@ -388,12 +386,12 @@ def run_realtime_agent(
             # a measurement's time is its tick times the world's period
             bound = max_age_ticks(sensing.t / sensing.tick) if sensing.tick > 0 else None
             if bound is not None:
-                fresh = np.array([e is not None and age <= bound for e, age in zip(received, ages)], dtype=bool)
-                observed = present & fresh
+                fresh = [e is not None and age <= bound for e, age in zip(received, ages)]
+                observed = [p and f for p, f in zip(present, fresh)]
                 left_out_stale.update(j for j, p, f in zip(neighbours, present, fresh) if p and not f)
-            nbr_est, nbr_vel = _neighbour_arrays(cfg, received)
-            result = control_step(state, sensing, nbr_est, nbr_vel, observed=None if observed.all() else observed,
-                                  present=None if present.all() else present)
+            nbr_est, nbr_vel = neighbour_arrays(cfg, received)
+            result = control_step(state, sensing, nbr_est, nbr_vel, observed=None if all(observed) else observed,
+                                  present=None if all(present) else present)
             compute = time.perf_counter() - t0
             step_cpu += time.thread_time() - c0
             last_estimate = codec.estimate(result.estimate)
@@ -472,16 +470,6 @@ def split_overruns(overruns: list[tuple[int, int]], last_tick: int | None) -> tu
     return total - after, after
 
 
-def _neighbour_arrays(cfg: AgentConfig, received: list[Estimate | None]) -> tuple[np.ndarray, np.ndarray]:
-    """(m, K, 2) estimates and (m, 2) velocities; zeros for neighbours never heard (left out)."""
-    est = np.zeros((len(received), cfg.n_estimates, 2))
-    vel = np.zeros((len(received), 2))
-    for row, e in enumerate(received):
-        if e is not None:
-            est[row], vel[row] = e.estimates, e.velocity
-    return est, vel
-
-
 def _join_running(cfg: AgentConfig, box: _Mailbox, body: Body, pid: int):
     """(first measurement, state) of an agent joining a run already going.
 
@@ -494,8 +482,8 @@ def _join_running(cfg: AgentConfig, box: _Mailbox, body: Body, pid: int):
             box.changed.wait(cfg.dt / 4)
         received = [box.estimates.get(j) for j in cfg.neighbours]
     first, _ = body.newest()
-    heard = np.array([e is not None for e in received], dtype=bool)
-    state = rejoined_state(cfg, first, _neighbour_arrays(cfg, received)[0], heard)
+    heard = [e is not None for e in received]
+    state = rejoined_state(cfg, first, neighbour_arrays(cfg, received)[0], heard)
     from_whom = [j for j, h in zip(cfg.neighbours, heard) if h]
     print(
         f"agent {cfg.agent_id}: joined the running run at world tick {first.tick} (pid {pid}); "

@@ -147,8 +147,9 @@ def run_process(args) -> int:
         "rejected": dict(report.rejected),
         "cpu_s": time.process_time(),
         # peak RSS and CPU so far, read while this agent is still alive; and the peak of its
-        # command line's parse before the exec (None for a forked agent: it had none)
-        "usage": usage and usage | {"parse_vm_hwm_kb": args.parse_peak_kb},
+        # command line's parse before the exec (None for a forked agent: it had none), and
+        # whether numpy came into this image (a plan's random fates bring it; nothing else)
+        "usage": usage and usage | {"parse_vm_hwm_kb": args.parse_peak_kb, "numpy_loaded": "numpy" in sys.modules},
         "lockstep_cpu_s": lockstep_cpu,
     }
     print(json.dumps(summary), flush=True)

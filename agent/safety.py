@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
+from zflock.agent.messages import Array, as_list
 
 FREE, FILTERED, STOPPED = 0, 1, 2  # what the filter did to a command
 
@@ -68,7 +68,7 @@ class Filtered:
 
 
 def barrier_rows(
-    barrier: Barrier, proximity: np.ndarray, walls: np.ndarray | None
+    barrier: Barrier, proximity: Array, walls: Array | None
 ) -> tuple[list[tuple[float, float]], list[float]]:
     """The barrier constraints A x <= b on the point velocity x = [v, l w], body frame.
 
@@ -93,25 +93,27 @@ def barrier_rows(
     l, gamma, d_b = barrier.projection, barrier.gain, barrier.point_distance
     d_b_sq, cos, sin = d_b * d_b, math.cos, math.sin
     a, b = [], []
-    for x, y, phi in proximity.tolist():
+    for x, y, phi in as_list(proximity):
         # q = p~_i - p~_j = l e1 - (p_j - p_i) - l [cos phi, sin phi]
         qx, qy = l - x - l * cos(phi), -y - l * sin(phi)
         a.append((-2.0 * qx, -2.0 * qy))
         b.append(0.5 * gamma * (qx * qx + qy * qy - d_b_sq))
     if walls is not None:
-        for nx, ny, d in walls.tolist():
+        for nx, ny, d in as_list(walls):
             a.append((-nx, -ny))
             b.append(gamma * (d + l * nx - 0.5 * d_b))
     return a, b
 
 
-def nearest_feasible(target: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> np.ndarray | None:
+def nearest_feasible(
+    target: tuple[float, float], a: list[tuple[float, float]], b: list[float], tol: float = 1e-12
+) -> tuple[float, float] | None:
     """argmin ||x - target||^2 subject to a x <= b, exactly; None when infeasible.
 
     The minimiser of a projection onto a polygon is ``target`` itself, the projection of
     ``target`` onto one constraint line, or a vertex where two lines cross (the KKT point
     has an active set of rank 0, 1 or 2), so the feasible candidate nearest to ``target``
-    among those is the solution.
+    among those is the solution. On Python floats, as :func:`barrier_rows`.
 
     Parameters
     ----------
@@ -121,38 +123,44 @@ def nearest_feasible(target: np.ndarray, a: np.ndarray, b: np.ndarray, tol: floa
     tol : float
         Feasibility slack, relative to each row's scale ||a_k|| (1 + ||x||) + |b_k|.
     """
-    norm_sq = np.einsum("ij,ij->i", a, a)
-    empty = norm_sq == 0.0
-    if np.any(b[empty] < 0.0):
-        return None  # 0 <= b_k < 0: no x satisfies the row
-    a, b, norm_sq = a[~empty], b[~empty], norm_sq[~empty]
-    scale = np.sqrt(norm_sq)
+    rows = []  # (a_x, a_y, b, ||a||^2, ||a||) of the rows that constrain anything
+    for (ax, ay), bk in zip(a, b):
+        norm_sq = ax * ax + ay * ay
+        if norm_sq == 0.0:
+            if bk < 0.0:
+                return None  # 0 <= b_k < 0: no x satisfies the row
+            continue
+        rows.append((ax, ay, bk, norm_sq, math.sqrt(norm_sq)))
 
-    def feasible(x: np.ndarray) -> np.ndarray:
-        """(c,) bool for candidates x (c, 2)."""
-        size = scale[None, :] * (1.0 + np.abs(x).max(axis=1, keepdims=True)) + np.abs(b)[None, :]
-        return np.all(x @ a.T - b[None, :] <= tol * size, axis=1)
+    def feasible(x: float, y: float) -> bool:
+        big = 1.0 + max(abs(x), abs(y))
+        return all(x * ax + y * ay - bk <= tol * (scale * big + abs(bk)) for ax, ay, bk, _, scale in rows)
 
-    if feasible(target[None, :])[0]:
-        return target.copy()
-    excess = a @ target - b
-    on_lines = target[None, :] - (excess / norm_sq)[:, None] * a
-    i, j = np.triu_indices(len(b), 1)
-    det = a[i, 0] * a[j, 1] - a[i, 1] * a[j, 0]
-    crossing = np.abs(det) > 1e-12 * scale[i] * scale[j]
-    i, j, det = i[crossing], j[crossing], det[crossing]
-    # Cramer's rule for a_i x = b_i, a_j x = b_j
-    vertices = np.stack([(b[i] * a[j, 1] - b[j] * a[i, 1]) / det, (a[i, 0] * b[j] - a[j, 0] * b[i]) / det], axis=-1)
-    candidates = np.concatenate([on_lines, vertices])
-    candidates = candidates[feasible(candidates)]
-    if len(candidates) == 0:
-        return None
-    return candidates[np.argmin(np.einsum("ij,ij->i", candidates - target, candidates - target))]
+    tx, ty = target
+    if feasible(tx, ty):
+        return tx, ty
+    candidates = []
+    for ax, ay, bk, norm_sq, _ in rows:
+        step = (tx * ax + ty * ay - bk) / norm_sq
+        candidates.append((tx - step * ax, ty - step * ay))
+    for i, (aix, aiy, bi, _, si) in enumerate(rows):
+        for ajx, ajy, bj, _, sj in rows[i + 1:]:
+            det = aix * ajy - aiy * ajx
+            if abs(det) > 1e-12 * si * sj:
+                # Cramer's rule for a_i x = b_i, a_j x = b_j
+                candidates.append(((bi * ajy - bj * aiy) / det, (aix * bj - ajx * bi) / det))
+    best, best_sq = None, math.inf
+    for x, y in candidates:
+        if feasible(x, y):
+            dx, dy = x - tx, y - ty
+            if dx * dx + dy * dy < best_sq:  # strict: the first of equally near ones
+                best, best_sq = (x, y), dx * dx + dy * dy
+    return best
 
 
 def create_safety_filter(
     barrier: Barrier, v_max: float | None, w_max: float | None
-) -> Callable[[float, float, np.ndarray, np.ndarray | None], Filtered]:
+) -> Callable[[float, float, Array | None, Array | None], Filtered]:
     """The safety filter of one agent, called as ``filter(v, w, proximity, walls)``.
 
     ``v`` (m/s) and ``w`` (rad/s) are the law's command after its own actuator limits;
@@ -162,14 +170,13 @@ def create_safety_filter(
     l = barrier.projection
     box_a, box_b = [], []
     if v_max is not None:
-        box_a += [[1.0, 0.0], [-1.0, 0.0]]
+        box_a += [(1.0, 0.0), (-1.0, 0.0)]
         box_b += [v_max, v_max]
     if w_max is not None:
-        box_a += [[0.0, 1.0], [0.0, -1.0]]
+        box_a += [(0.0, 1.0), (0.0, -1.0)]
         box_b += [l * w_max, l * w_max]
-    box_a, box_b = np.array(box_a, dtype=float).reshape(-1, 2), np.array(box_b, dtype=float)
 
-    def safety_filter(v: float, w: float, proximity: np.ndarray | None, walls: np.ndarray | None) -> Filtered:
+    def safety_filter(v: float, w: float, proximity: Array | None, walls: Array | None) -> Filtered:
         if proximity is None:
             return Filtered(0.0, 0.0, STOPPED)  # a measurement without proximity: not safe to move
         if len(proximity) == 0 and (walls is None or len(walls) == 0):
@@ -178,13 +185,11 @@ def create_safety_filter(
         lw = l * w
         if all(ax * v + ay * lw <= bk for (ax, ay), bk in zip(a, b)):
             return Filtered(v, w, FREE)  # the common case (the law's command is inside its own limits)
-        wanted = np.array((v, lw))
-        a, b = np.array(a, dtype=float), np.array(b, dtype=float)
-        x = nearest_feasible(wanted, np.concatenate([a, box_a]), np.concatenate([b, box_b]))
+        x = nearest_feasible((v, lw), a + box_a, b + box_b)
         if x is None:
             return Filtered(0.0, 0.0, STOPPED)
-        if x[0] == wanted[0] and x[1] == wanted[1]:
+        if x == (v, lw):
             return Filtered(v, w, FREE)  # (v, w) themselves: x_1 / l need not round back to w
-        return Filtered(float(x[0]), float(x[1]) / l, FILTERED)
+        return Filtered(x[0], x[1] / l, FILTERED)
 
     return safety_filter

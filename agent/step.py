@@ -26,11 +26,9 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
-
 from zflock.agent import laws
 from zflock.agent.config import AgentConfig
-from zflock.agent.messages import Command, Estimate, Sensing
+from zflock.agent.messages import Array, Command, Estimate, Sensing, as_list
 from zflock.agent.safety import create_safety_filter
 
 
@@ -41,16 +39,16 @@ class AgentState:
     Attributes
     ----------
     estimates : (K, 2)
-        Observer states for the current tick, working frame.
+        Observer states for the current tick, working frame (a list of row tuples).
     velocity : (2,)
-        Own velocity of the previous tick in the current working frame, m/s.
+        Own velocity of the previous tick in the current working frame, m/s (a tuple).
     prev_theta_tilde, prev_w : float
         Last tick's heading error (rad) and applied turn rate (rad/s); used by the
         backward-difference theta_d rate. ``has_history`` is False before the first tick.
     """
 
-    estimates: np.ndarray
-    velocity: np.ndarray
+    estimates: list[tuple[float, float]]
+    velocity: tuple[float, float]
     prev_theta_tilde: float = 0.0
     prev_w: float = 0.0
     has_history: bool = False
@@ -70,19 +68,17 @@ def initial_state(cfg: AgentConfig, first: Sensing) -> AgentState:
     A target leader starts its v_T estimate at v_T(0) (Theorem 2), and with
     ``leader_estimates = "measured"`` its e_T estimate at e_T(0) too.
     """
-    estimates = np.array(cfg.initial_estimates, dtype=float).reshape(cfg.n_estimates, 2)
+    estimates = [(float(x), float(y)) for x, y in cfg.initial_estimates]
     if cfg.is_target_leader:
         measured = _working_vectors(cfg, first, first.references)
         if cfg.leader_estimates == "measured":
             estimates = measured
         else:
             estimates[0] = measured[0]
-    return AgentState(estimates=estimates, velocity=np.zeros(2))
+    return AgentState(estimates=estimates, velocity=(0.0, 0.0))
 
 
-def rejoined_state(
-    cfg: AgentConfig, sensing: Sensing, neighbour_estimates: np.ndarray, heard: np.ndarray
-) -> AgentState:
+def rejoined_state(cfg: AgentConfig, sensing: Sensing, neighbour_estimates: Array, heard: list[bool]) -> AgentState:
     """State of an agent that joins a run already going (a replacement process).
 
     Its observer starts at the mean of its neighbours' estimates, each turned from its
@@ -101,10 +97,18 @@ def rejoined_state(
         Neighbours whose row holds an estimate (the others' rows are ignored); with none
         heard the agent starts from its configured initial estimates.
     """
-    if cfg.is_target_leader or not heard.any():
+    if cfg.is_target_leader or not any(heard):
         return initial_state(cfg, sensing)
-    mine = _from_neighbours(cfg, sensing, neighbour_estimates)[heard].mean(axis=0)
-    return AgentState(estimates=mine, velocity=np.zeros(2))
+    rows = [r for r, h in zip(_from_neighbours(cfg, sensing, as_list(neighbour_estimates)), heard) if h]
+    # the mean as numpy's: the sum in order, then one division
+    mine = []
+    for k in range(cfg.n_estimates):
+        sx = sy = 0.0
+        for r in rows:
+            sx += r[k][0]
+            sy += r[k][1]
+        mine.append((sx / len(rows), sy / len(rows)))
+    return AgentState(estimates=mine, velocity=(0.0, 0.0))
 
 
 def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimate:
@@ -112,32 +116,31 @@ def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimat
     return Estimate(sender=cfg.agent_id, tick=tick, estimates=state.estimates, velocity=state.velocity)
 
 
-def _working_vectors(cfg: AgentConfig, sensing: Sensing, body_vectors: np.ndarray) -> np.ndarray:
-    """Body-frame vectors (..., 2) expressed in the working frame."""
+def _working_vectors(cfg: AgentConfig, sensing: Sensing, body_vectors: Array) -> list[tuple[float, float]]:
+    """Body-frame vectors (k, 2) expressed in the working frame: Rot(compass) r."""
+    rows = [(x, y) for x, y in as_list(body_vectors)]
     if not cfg.compass:
-        return body_vectors
-    return body_vectors @ laws.rotation(sensing.compass).T
+        return rows
+    c, s = math.cos(sensing.compass), math.sin(sensing.compass)
+    return [(c * x - s * y, s * x + c * y) for x, y in rows]
 
 
-def _from_neighbours(cfg: AgentConfig, sensing: Sensing, vectors: np.ndarray) -> np.ndarray:
-    """Neighbour vectors (m, ..., 2) in their senders' frames -> our working frame."""
+def _from_neighbours(cfg: AgentConfig, sensing: Sensing, vectors: list) -> list[list[tuple[float, float]]]:
+    """Neighbour vectors (m, K, 2) in their senders' frames -> our working frame."""
     if cfg.compass:
-        return vectors
-    c, s = np.cos(sensing.rel_headings), np.sin(sensing.rel_headings)
-    shape = (-1,) + (1,) * (vectors.ndim - 2)
-    c, s = c.reshape(shape), s.reshape(shape)
-    x, y = vectors[..., 0], vectors[..., 1]
-    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+        return [[(x, y) for x, y in rows] for rows in vectors]
+    turns = [(math.cos(a), math.sin(a)) for a in as_list(sensing.rel_headings)]
+    return [[(c * x - s * y, s * x + c * y) for x, y in rows] for (c, s), rows in zip(turns, vectors)]
 
 
 def agent_step(
     cfg: AgentConfig,
     state: AgentState,
     sensing: Sensing,
-    neighbour_estimates: np.ndarray,
-    neighbour_velocities: np.ndarray,
-    observed: np.ndarray | None = None,
-    present: np.ndarray | None = None,
+    neighbour_estimates: Array,
+    neighbour_velocities: Array,
+    observed: list[bool] | None = None,
+    present: list[bool] | None = None,
 ) -> StepResult:
     """Compute one tick: ``create_agent_step(cfg)(state, sensing, ...)``.
 
@@ -194,39 +197,40 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
     def step(
         state: AgentState,
         sensing: Sensing,
-        neighbour_estimates: np.ndarray,
-        neighbour_velocities: np.ndarray,
-        observed: np.ndarray | None = None,
-        present: np.ndarray | None = None,
+        neighbour_estimates: Array,
+        neighbour_velocities: Array,
+        observed: list[bool] | None = None,
+        present: list[bool] | None = None,
     ) -> StepResult:
         est = state.estimates
-        own = est.tolist()  # K rows [x, y], working frame
-        nbr_est, nbr_vel = neighbour_estimates.tolist(), neighbour_velocities.tolist()
-        refs = None if sensing.references is None else sensing.references.tolist()
+        own = as_list(est)  # K rows (x, y), working frame
+        nbr_est, nbr_vel = as_list(neighbour_estimates), as_list(neighbour_velocities)
+        refs = None if sensing.references is None else as_list(sensing.references)
         if compass:
             heading = sensing.compass
-            # numpy's cos and sin, as the world's: the round trip body -> compass frame of a
-            # reference then cancels exactly where it should (the sign observer sees zeros)
-            ch, sh = float(np.cos(heading)), float(np.sin(heading))
+            # the world's cos and sin (math's, world.sensing.to_body): the round trip body ->
+            # compass frame of a reference then cancels exactly where it should (the sign
+            # observer sees zeros)
+            ch, sh = cos(heading), sin(heading)
             # body-frame vectors turned into the compass frame: Rot(heading) r
-            p_ij = [(-(ch * x - sh * y), -(sh * x + ch * y)) for x, y in sensing.rel_positions.tolist()]
+            p_ij = [(-(ch * x - sh * y), -(sh * x + ch * y)) for x, y in as_list(sensing.rel_positions)]
             if refs is not None:
                 refs = [[ch * x - sh * y, sh * x + ch * y] for x, y in refs]
         else:
             heading = 0.0
-            p_ij = [(-x, -y) for x, y in sensing.rel_positions.tolist()]
+            p_ij = [(-x, -y) for x, y in as_list(sensing.rel_positions)]
             # neighbour j's vectors turned from its frame into ours by theta_j - theta_i
-            turns = [(cos(a), sin(a)) for a in sensing.rel_headings.tolist()]
+            turns = [(cos(a), sin(a)) for a in as_list(sensing.rel_headings)]
             nbr_est = [[[c * x - s * y, s * x + c * y] for x, y in rows] for (c, s), rows in zip(turns, nbr_est)]
             nbr_vel = [[c * x - s * y, s * x + c * y] for (c, s), (x, y) in zip(turns, nbr_vel)]
         z = [px * px + py * py - dd for (px, py), dd in zip(p_ij, d_sq)]
         if present is not None:
-            keep = present.tolist()
+            keep = present
             p_ij = [p for p, k in zip(p_ij, keep) if k]
             z = [e for e, k in zip(z, keep) if k]
             nbr_vel = [v for v, k in zip(nbr_vel, keep) if k]
         if observed is not None:
-            nbr_est = [rows for rows, k in zip(nbr_est, observed.tolist()) if k]
+            nbr_est = [rows for rows, k in zip(nbr_est, observed) if k]
 
         if observes:
             # the consensus sum and the observer direction of every estimated signal; a sum
@@ -263,7 +267,7 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         vx, vy = v * cos(heading), v * sin(heading)
         if leader:
             # d/dt [v_T, e_T] = [a_T, v_T - p_n']
-            ax, ay = sensing.reference_rate.tolist()
+            ax, ay = as_list(sensing.reference_rate)
             if compass:
                 ax, ay = ch * ax - sh * ay, sh * ax + ch * ay
             ref_rates = [(ax, ay), (vtx - vx, vty - vy)]
@@ -295,7 +299,7 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
         nominal = None
         if safe is not None:
             # the barrier filter, before anything uses the applied (v, w): docs/safety.md
-            nominal = np.array((v, w))
+            nominal = (v, w)
             filtered = safe(v, w, sensing.proximity, sensing.walls)
             v, w = filtered.v, filtered.w
             vx, vy = v * cos(heading), v * sin(heading)
@@ -311,11 +315,10 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
             next_est = [(c * x + s * y, c * y - s * x) for x, y in next_est]
             vx, vy = c * vx + s * vy, c * vy - s * vx
 
-        next_est = np.array(next_est)
-        own_velocity = np.array((vx, vy))
+        own_velocity = (vx, vy)
         new_state = AgentState(next_est, own_velocity, theta_tilde, w, True)
         tick = sensing.tick
-        command = Command(me, tick, v, w, theta_tilde, np.array((ux, uy)), est, nominal)
+        command = Command(me, tick, v, w, theta_tilde, (ux, uy), est, nominal)
         return StepResult(new_state, command, Estimate(me, tick + 1, next_est, own_velocity))
 
     return step

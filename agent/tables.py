@@ -11,8 +11,6 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-import numpy as np
-
 
 def checked_number(value: object, fail: Callable[[str], Exception], low: float | None = None,
                    high: float | None = None, positive: bool = False) -> float:
@@ -146,6 +144,8 @@ class TableReader:
 
     def matrix(self, key: str, columns: int, rows: int | None = None):
         """A non-empty list of ``columns``-number rows as a float array (rows, columns)."""
+        import numpy as np  # here: the agent process reads no matrices and holds no numpy
+
         value = self.get(key)
         if value is None:
             raise self.fail(key, "missing")

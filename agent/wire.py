@@ -4,8 +4,9 @@ Nothing else in the project spells a key or packs a message. A message is a msgp
 ``[version, run_id, kind, sender, tick, body]``; ``body`` is a kind-specific array. The
 vectors of the per-tick kinds (SENSE, ESTIMATE, COMMAND) travel as *float blocks*: msgpack
 bin values holding little-endian IEEE doubles, one block per message part, decoded with one
-``np.frombuffer`` instead of a Python float per element; other kinds carry plain floats and
-ints. Sender 0 is the world; agents are 1..N. Decoding validates everything and raises
+``array("d")`` instead of a msgpack float per element; other kinds carry plain floats and
+ints. Decoded vectors are lists of floats and matrices lists of row tuples (the codec, like
+the agent process, imports no numpy); encoders take those or numpy arrays. Sender 0 is the world; agents are 1..N. Decoding validates everything and raises
 :class:`WireError` with a short reason, which receivers count and drop.
 """
 
@@ -13,11 +14,12 @@ from __future__ import annotations
 
 import math
 import struct
+import sys
+from array import array
 from dataclasses import dataclass
 from enum import IntEnum
 
 import msgpack
-import numpy as np
 
 from zflock.agent.messages import Command, Estimate, PoseFrame, Sensing, Timing
 
@@ -194,17 +196,36 @@ def decode_pose_frame(payload: bytes) -> PoseFrame:
     return frame
 
 
-def _floats(values: np.ndarray) -> list[float]:
-    return np.asarray(values, dtype=float).ravel().tolist()
-
-
-_F8 = np.dtype("<f8")
+_SWAP = sys.byteorder != "little"  # float blocks are little-endian; array("d") is native
 _HEAD = struct.Struct("<3d")  # three little-endian doubles: the bytes of _block((a, b, c))
+
+
+def _flat(values) -> list:
+    """An array field (a list of numbers or of rows, a tuple, a numpy array) as one flat
+    list, C order."""
+    if not isinstance(values, (list, tuple)):
+        return values.ravel().tolist()  # a numpy array (the world's)
+    if values and not isinstance(values[0], (int, float)):
+        return [x for row in values for x in row]
+    return list(values)
+
+
+def _floats(values) -> list[float]:
+    return [float(x) for x in _flat(values)]
+
+
+def _ints(values) -> list[int]:
+    return [int(x) for x in _flat(values)]
 
 
 def _block(values) -> bytes:
     """``values`` (any shape) as a float block: little-endian doubles, C order."""
-    return np.asarray(values, dtype=_F8).tobytes()
+    if not isinstance(values, (list, tuple)):
+        return values.astype("<f8", copy=False).tobytes()  # a numpy array (the world's)
+    block = array("d", _flat(values))
+    if _SWAP:
+        block.byteswap()
+    return block.tobytes()
 
 
 class Codec:
@@ -266,10 +287,10 @@ class Codec:
         return self._pack(Kind.CONFIG, WORLD_ID, agent, [plan])
 
     def timing(self, t: Timing) -> bytes:
-        ages = np.asarray(t.neighbour_age_ticks, dtype=int)
+        ages = t.neighbour_age_ticks
         body = [
             _ints(t.steps), _floats(t.period_s), _floats(t.late_s), _floats(t.compute_s),
-            _ints(t.sensing_tick), ages.shape[1], _ints(ages),
+            _ints(t.sensing_tick), len(ages[0]), _ints(ages),
         ]
         return self._pack(Kind.TIMING, t.sender, int(t.steps[0]), body)
 
@@ -362,17 +383,17 @@ class Codec:
         if kind is Kind.SENSE:
             t, compass, relative, refs, ref_rate, proximity, walls = body
             relative = _float_block(relative, None)
-            m, rest = divmod(relative.size, 3)
+            m, rest = divmod(len(relative), 3)
             if rest:
                 raise WireError("wrong vector length")
             # positional: a frozen dataclass is built much faster so (a SENSE per agent and tick)
             return Sensing(
                 tick,
                 _finite(t),
-                relative[: 2 * m].reshape(m, 2),
+                _pairs(relative[: 2 * m]),
                 relative[2 * m:],
                 None if compass is None else _finite(compass),
-                None if refs is None else _float_block(refs, 2 * self.k).reshape(self.k, 2),
+                None if refs is None else _pairs(_float_block(refs, 2 * self.k)),
                 None if ref_rate is None else _float_block(ref_rate, 2),
                 None if proximity is None else _rows(proximity, 3),
                 None if walls is None else _rows(walls, 3),
@@ -380,13 +401,13 @@ class Codec:
         if kind is Kind.ESTIMATE:
             (values,) = body
             values = _float_block(values, 2 * self.k + 2)
-            return Estimate(sender, tick, values[:-2].reshape(self.k, 2), values[-2:])
+            return Estimate(sender, tick, _pairs(values[:-2]), values[-2:])
         if kind is Kind.COMMAND:
             values, nominal = body
             values = _float_block(values, 5 + 2 * self.k)
-            v, w, theta_tilde = values[:3].tolist()
+            v, w, theta_tilde = values[:3]
             nominal = None if nominal is None else _float_block(nominal, 2)
-            return Command(sender, tick, v, w, theta_tilde, values[3:5], values[5:].reshape(self.k, 2), nominal)
+            return Command(sender, tick, v, w, theta_tilde, values[3:5], _pairs(values[5:]), nominal)
         if kind in (Kind.HELLO, Kind.PROBE, Kind.FAULT_ACK, Kind.HEARTBEAT):
             return None
         if kind is Kind.AGENT_LOST:
@@ -438,7 +459,7 @@ class Codec:
         if kind is Kind.TIMING:
             steps, period, late, compute, sensing_tick, m, ages = body
             steps = _int_vector(steps, None)
-            size = steps.size
+            size = len(steps)
             if type(m) is not int or m < 0 or size == 0:
                 raise WireError("timing body")
             return Timing(
@@ -448,25 +469,33 @@ class Codec:
                 _vector(late, size),
                 _vector(compute, size),
                 _int_vector(sensing_tick, size),
-                _int_vector(ages, size * m).reshape(size, m),
+                _chunks(_int_vector(ages, size * m), m, size),
             )
         # Kind.POSES, the last one
         t, ids, flat = body
         if not isinstance(ids, list) or any(type(i) is not int or i < 1 for i in ids) or len(set(ids)) != len(ids):
             raise WireError("poses body")
-        return PoseFrame(tick, _finite(t), tuple(ids), _vector(flat, 3 * len(ids)).reshape(-1, 3))
+        return PoseFrame(tick, _finite(t), tuple(ids), _row_tuples(_vector(flat, 3 * len(ids)), 3))
 
 
-def _ints(values) -> list[int]:
-    return np.asarray(values, dtype=int).ravel().tolist()
+def _pairs(values: list[float]) -> list[tuple[float, float]]:
+    return list(zip(values[0::2], values[1::2]))
 
 
-def _int_vector(values: object, size: int | None) -> np.ndarray:
+def _row_tuples(values: list[float], columns: int) -> list[tuple[float, ...]]:
+    return list(zip(*(values[c::columns] for c in range(columns))))
+
+
+def _chunks(values: list, width: int, count: int) -> list[list]:
+    return [values[i * width:(i + 1) * width] for i in range(count)]
+
+
+def _int_vector(values: object, size: int | None) -> list[int]:
     if not isinstance(values, list) or (size is not None and len(values) != size):
         raise WireError("wrong vector length")
     if any(type(x) is not int for x in values):
         raise WireError("non-integer value")
-    return np.array(values, dtype=int)
+    return values
 
 
 def _finite(x: object) -> float:
@@ -475,29 +504,32 @@ def _finite(x: object) -> float:
     return float(x)
 
 
-def _float_block(raw: object, size: int | None) -> np.ndarray:
-    """A float block of ``size`` doubles (any number with None) as a read-only array."""
+def _float_block(raw: object, size: int | None) -> list[float]:
+    """A float block of ``size`` doubles (any number with None) as a list of floats."""
     if type(raw) is not bytes:
         raise WireError("not a float block")
     if len(raw) % 8 or (size is not None and len(raw) != 8 * size):
         raise WireError("wrong vector length")
-    values = np.frombuffer(raw, _F8)
+    block = array("d", raw)
+    if _SWAP:
+        block.byteswap()
+    values = block.tolist()
     # one sum is nan or inf if any element is (it also rejects values whose partial sums
     # pass 1e308: no physical quantity of a run is that large)
-    if not math.isfinite(sum(values.tolist())):
+    if not math.isfinite(sum(values)):
         raise WireError("non-finite value")
     return values
 
 
-def _rows(raw: object, columns: int) -> np.ndarray:
-    """A float block of whole rows of ``columns`` doubles, shape (rows, columns)."""
+def _rows(raw: object, columns: int) -> list[tuple[float, ...]]:
+    """A float block of whole rows of ``columns`` doubles: a list of row tuples."""
     values = _float_block(raw, None)
-    if values.size % columns:
+    if len(values) % columns:
         raise WireError("wrong vector length")
-    return values.reshape(-1, columns)
+    return _row_tuples(values, columns)
 
 
-def _vector(values: object, size: int | None) -> np.ndarray:
+def _vector(values: object, size: int | None) -> list[float]:
     if type(values) is not list or (size is not None and len(values) != size):
         raise WireError("wrong vector length")
     for x in values:
@@ -507,4 +539,4 @@ def _vector(values: object, size: int | None) -> np.ndarray:
     # quantity of a run is that large)
     if not math.isfinite(sum(values)):
         raise WireError("non-finite or non-numeric value")
-    return np.array(values, dtype=float)
+    return [float(x) for x in values]

@@ -175,7 +175,7 @@ def fixed_bench_runs(monkeypatch) -> None:
     standalone = {"median": 45.0, "max": 45.0}
     monkeypatch.setattr(bench_probes, "standalone_agents", lambda s, src, folder: {
         "n": s.n, "command": "fixed", "peak_rss_mb": standalone, "image_peak_rss_mb": standalone,
-        "parse_peak_rss_mb": standalone, "pss_mb": standalone})
+        "parse_peak_rss_mb": standalone, "pss_mb": standalone, "agents_with_numpy": 0})
     monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
     monkeypatch.setattr(bench, "vectorised_once", lambda s: {"ticks_per_s": 5000.0, "wall_s": 0.02})
 

@@ -150,7 +150,7 @@ def test_the_schedule_is_what_the_reference_receivers_use(paper, name):
             m = len(use.estimates)
             assert sc.sense[tick, i] == use.sense
             assert sc.est[tick, i, :m].tolist() == [-1 if x is None else x for x in use.estimates]
-            assert sc.observed[tick, i, :m].tolist() == ([True] * m if use.observed is None else use.observed.tolist())
+            assert sc.observed[tick, i, :m].tolist() == ([True] * m if use.observed is None else use.observed)
             assert sc.frozen[tick, i] == use.frozen
         assert sc.cmd[tick].tolist() == [-1 if x is None else x for x in commands.at(tick)]
 

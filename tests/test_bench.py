@@ -158,6 +158,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
     for key in ("peak_rss_mb", "image_peak_rss_mb", "parse_peak_rss_mb", "pss_mb"):
         assert _positive(alone[key]["median"]) and alone[key]["max"] >= alone[key]["median"], key
     assert alone["peak_rss_mb"]["max"] == max(alone["image_peak_rss_mb"]["max"], alone["parse_peak_rss_mb"]["max"])
+    assert alone["agents_with_numpy"] == 0  # an agent process holds no numpy (its largest part)
     logs = runs / "standalone-n5" / "run" / "logs"
     assert len(list(logs.glob("agent_*.out"))) == 5 and not (logs / "zygote.log").exists()
     # the ceiling sends what a real run sends: same sizes per message kind

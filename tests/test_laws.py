@@ -60,7 +60,7 @@ def test_observer_directions():
 
 def test_unit_and_boundary_are_rotation_equivariant_sign_is_not():
     x = np.array([0.3, -0.7])
-    rot = laws.rotation(0.9)
+    rot = np.array(laws.rotation(0.9))
     for kind in ("unit", "boundary"):
         f = laws.create_observer_direction(kind, 0.1)
         np.testing.assert_allclose(f(*rot @ x), rot @ f(*x), atol=1e-15)

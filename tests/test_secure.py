@@ -132,7 +132,7 @@ class Listener:
             kind, sender, _, body = self.codec.decode(sample.payload.to_bytes())
         except WireError:
             return
-        value = body.v if kind is Kind.COMMAND else float(body.estimates[0, 0])
+        value = body.v if kind is Kind.COMMAND else float(body.estimates[0][0])
         with self.changed:
             self.accepted.append((str(sample.key_expr), sender, value))
             self.changed.notify_all()

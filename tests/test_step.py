@@ -121,7 +121,7 @@ def test_agreeing_estimates_give_an_observer_rate_of_exactly_zero(observer):
     cfg = config(observer=observer, compass=True, neighbours=(2, 3, 4, 5, 6, 7), distances=(1.0,) * 6)
     s = sensing(compass=0.0, rel_positions=np.tile([1.0, 0.0], (6, 1)), rel_headings=np.zeros(6), references=own.copy())
     out = agent_step(cfg, AgentState(own.copy(), np.zeros(2)), s, np.tile(own, (6, 1, 1)), np.zeros((6, 2)))
-    assert out.state.estimates.tolist() == own.tolist()
+    assert [list(r) for r in out.state.estimates] == own.tolist()
 
 
 def composed_laws(cfg: AgentConfig, state: AgentState, s: Sensing, nbr_est, nbr_vel, observed, present):
@@ -129,11 +129,11 @@ def composed_laws(cfg: AgentConfig, state: AgentState, s: Sensing, nbr_est, nbr_
     what the step must compute. Returns (u, theta~, v, w, next estimates, own velocity)."""
     g = cfg.gains
     if cfg.compass:
-        heading, rot_t = s.compass, laws.rotation(s.compass).T
+        heading, rot_t = s.compass, np.array(laws.rotation(s.compass)).T
         p_ij, refs = -(s.rel_positions @ rot_t), None if s.references is None else s.references @ rot_t
     else:
         heading, p_ij, refs = 0.0, -s.rel_positions, s.references
-        turns = [laws.rotation(a) for a in s.rel_headings]
+        turns = [np.array(laws.rotation(a)) for a in s.rel_headings]
         nbr_est = np.array([e @ r.T for e, r in zip(nbr_est, turns)])
         nbr_vel = np.array([v @ r.T for v, r in zip(nbr_vel, turns)])
     p_ij, nbr_vel = p_ij[present], nbr_vel[present]
@@ -167,7 +167,7 @@ def composed_laws(cfg: AgentConfig, state: AgentState, s: Sensing, nbr_est, nbr_
     measured = leader and cfg.leader_estimates == "measured"
     next_est = refs + cfg.dt * ref_rates if measured else est + cfg.dt * rates
     if not cfg.compass:
-        back = laws.rotation(-w * cfg.dt).T
+        back = np.array(laws.rotation(-w * cfg.dt)).T
         next_est, own_vel = next_est @ back, own_vel @ back
     return u, theta_tilde, v, w, next_est, own_vel
 
@@ -212,3 +212,11 @@ def test_the_pure_step_imports_no_codec_and_no_transport():
     probe = "import sys, zflock.agent.step; print(sorted({'msgpack', 'zenoh'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.processes
+def test_the_modules_of_an_agent_process_import_no_numpy():
+    probe = ("import sys, zflock.agent.__main__, zflock.agent.runner, zflock.agent.realtime, zflock.agent.process, "
+             "zflock.agent.faults.control, zflock.agent.gpio, zflock.agent.ros2.body; print('numpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

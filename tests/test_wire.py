@@ -139,7 +139,7 @@ def test_proximity_walls_and_nominal_round_trip(codec):
     np.testing.assert_array_equal(got.proximity, s.proximity)
     np.testing.assert_array_equal(got.walls, s.walls)
     empty = codec.decode(codec.sense(Sensing(3, 0.03, np.zeros((1, 2)), np.zeros(1), proximity=np.zeros((0, 3)))))[3]
-    assert empty.proximity.shape == (0, 3) and empty.walls is None
+    assert empty.proximity == [] and empty.walls is None
     c = Command(2, 5, 0.1, -0.3, 0.01, np.array([1.0, 2.0]), np.array([[3.0, 4.0]]), np.array([0.2, -0.4]))
     np.testing.assert_array_equal(codec.decode(codec.command(c))[3].nominal, [0.2, -0.4])
     assert codec.decode(codec.command(replace(c, nominal=None)))[3].nominal is None

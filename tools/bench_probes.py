@@ -199,7 +199,8 @@ def standalone_agents(scenario, source: Path, folder: Path) -> dict:
     agent``, the same entry point); each agent's peak resident memory, MB, from the summary
     it prints while alive: of the agent's image (``image_peak_rss_mb``, VmHWM), of its
     command line's parse before the exec (``parse_peak_rss_mb``, agent.options), the larger
-    of the two (``peak_rss_mb``: the process's), and its PSS."""
+    of the two (``peak_rss_mb``: the process's), and its PSS; and how many of the agents had
+    numpy in their image (``agents_with_numpy``: none, without a fault plan)."""
     # the launcher starts `python -m zflock.agent ARGS` when it forks no agents
     py = shlex.quote(sys.executable)
     wrapper = _interpreter(folder, f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; '
@@ -222,4 +223,5 @@ def standalone_agents(scenario, source: Path, folder: Path) -> dict:
         "image_peak_rss_mb": mb([u["vm_hwm_kb"] for u in usages]),
         "parse_peak_rss_mb": mb([u["parse_vm_hwm_kb"] for u in usages]),
         "pss_mb": mb([u["pss_kb"] for u in usages]),
+        "agents_with_numpy": sum(bool(u.get("numpy_loaded")) for u in usages),
     }

@@ -78,7 +78,9 @@ def _lockstep(result: dict) -> list[str]:
             f"RSS of such a process, of its command line's parse before the exec and of the agent's image after it, "
             f"{alone['peak_rss_mb']['max']:.1f} MB (median {alone['peak_rss_mb']['median']:.1f}); of the parse "
             f"alone {alone['parse_peak_rss_mb']['max']:.1f} MB, of the image alone "
-            f"{alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB."
+            f"{alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB. Agents "
+            f"with numpy in their image: {alone.get('agents_with_numpy', 'not measured')} (an agent imports it "
+            f"only for a fault plan's random fates)."
         )]
     return lines
 

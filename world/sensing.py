@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,9 @@ class NoiseModel:
 
 def to_body(vectors: np.ndarray, heading: float) -> np.ndarray:
     """World-frame vectors (..., 2) in the body frame of an agent with ``heading`` (rad)."""
-    c, s = np.cos(heading), np.sin(heading)
+    # math's cos and sin, as the agent's step turns them back with (numpy's vector functions
+    # need not agree with them in the last bit on every machine)
+    c, s = math.cos(heading), math.sin(heading)
     return np.stack([c * vectors[..., 0] + s * vectors[..., 1], -s * vectors[..., 0] + c * vectors[..., 1]], axis=-1)
 
 

@@ -10,27 +10,37 @@ Modules: :mod:`.models` (ramps, loss and delay models), :mod:`.plan` (the plan),
 :mod:`.epochs` (the plans of a run over time, live changes), :mod:`.lockstep` (ticks),
 :mod:`.ledger` (what was injected), :mod:`.realtime` (wall-clock delivery at the transport
 seam) and :mod:`.control` (realtime live control and ledgers). The names callers use are
-importable from the package itself.
+importable from the package itself; each is imported with its module when first asked for,
+so an agent process that applies no plan never loads the array modules (nor numpy).
 """
 
-from zflock.agent.faults.epochs import Epoch, Epochs, apply_change, describe, requested_plan
-from zflock.agent.faults.fates import ON_TIME, Fate, LinkFates
-from zflock.agent.faults.files import load_fault_plan, parse_fault_table, parse_fault_text, plan_to_toml, plan_warnings
-from zflock.agent.faults.ledger import AGE_BINS, delay_histogram, fault_ledger, run_links
-from zflock.agent.faults.lockstep import Faults, HoldLast, LockstepLink, late_ticks
-from zflock.agent.faults.models import (
-    Bernoulli, BoundedPareto, Constant, Empirical, FourState, GilbertElliott, Pattern, Ramp, Rate, TruncatedNormal,
-    Uniform,
-)
-from zflock.agent.faults.plan import (
-    CHANNELS, NO_FAULTS, WORLD, FaultPlan, FaultPlanError, Freeze, LinkConfig, LinkRule, Partition,
-)
+from __future__ import annotations
 
-__all__ = [
-    "AGE_BINS", "CHANNELS", "NO_FAULTS", "ON_TIME", "WORLD", "Bernoulli", "BoundedPareto", "Constant", "Empirical",
-    "Epoch", "Epochs", "Fate", "FaultPlan", "FaultPlanError", "Faults", "FourState", "Freeze", "GilbertElliott",
-    "HoldLast", "LinkConfig", "LinkFates", "LinkRule", "LockstepLink", "Partition", "Pattern", "Ramp", "Rate",
-    "TruncatedNormal", "Uniform", "apply_change", "delay_histogram", "describe", "fault_ledger", "late_ticks",
-    "load_fault_plan", "parse_fault_table", "parse_fault_text", "plan_to_toml", "plan_warnings", "requested_plan",
-    "run_links",
-]
+import importlib
+
+_HOMES = {
+    "epochs": ("Epoch", "Epochs", "apply_change", "describe", "requested_plan"),
+    "fates": ("ON_TIME", "Fate", "LinkFates"),
+    "files": ("load_fault_plan", "parse_fault_table", "parse_fault_text", "plan_to_toml", "plan_warnings"),
+    "ledger": ("AGE_BINS", "delay_histogram", "fault_ledger", "run_links"),
+    "lockstep": ("Faults", "HoldLast", "LockstepLink", "late_ticks"),
+    "models": ("Bernoulli", "BoundedPareto", "Constant", "Empirical", "FourState", "GilbertElliott", "Pattern", "Ramp",
+               "Rate", "TruncatedNormal", "Uniform"),
+    "plan": ("CHANNELS", "NO_FAULTS", "WORLD", "FaultPlan", "FaultPlanError", "Freeze", "LinkConfig", "LinkRule",
+             "Partition"),
+}
+_MODULE_OF = {name: module for module, names in _HOMES.items() for name in names}
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

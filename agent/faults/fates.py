@@ -13,10 +13,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from zflock.agent.faults.plan import CHANNEL_CODE, FaultPlan, LinkConfig
+
+if TYPE_CHECKING:
+    import numpy as np
 
 BLOCK = 256  # draws generated per generator call
 
@@ -44,6 +46,8 @@ ON_TIME = Fate((0.0,))
 def block_draws(key: tuple[int, ...], block: int) -> np.ndarray:
     """Draws ``block * BLOCK`` to ``(block + 1) * BLOCK - 1`` of the stream ``key`` =
     (seed, channel code, src, dst, stream): (BLOCK,) uniform in [0, 1)."""
+    import numpy as np  # here, not above: an agent without a fault plan draws nothing and holds no numpy
+
     gen = np.random.Philox(np.random.SeedSequence([*key, block]))
     # 53 high bits -> a double in [0, 1), independent of numpy's Generator methods
     return (gen.random_raw(BLOCK) >> np.uint64(11)).astype(np.float64) * 2.0**-53

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from zflock.agent.faults.epochs import Epochs
-from zflock.agent.faults.fate_tables import CAUSES, FateTable, fate_table
 from zflock.agent.faults.lockstep import Faults
 from zflock.agent.faults.plan import WORLD
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from zflock.agent.faults.fate_tables import FateTable
 
 AGE_BINS = 20  # ledger: ages of held messages are counted one by one up to this many ticks
 HIST_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # delay histogram bin edges, ms
@@ -74,6 +77,11 @@ def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int,
     with its ``max_age_ticks``. ``table`` is :func:`fate_table` of these links and ticks,
     when the caller has it already.
     """
+    # here: the lockstep ledger is the world's; a realtime agent counts with LinkRecord only
+    import numpy as np
+
+    from zflock.agent.faults.fate_tables import CAUSES, fate_table
+
     table = table or fate_table(faults, links, ticks)
     due, held = table.due, table.held
     seq = np.arange(ticks)
@@ -104,6 +112,8 @@ def fault_ledger(faults: Faults, links: list[tuple[str, int, int]], ticks: int,
 
 def _counts(values: np.ndarray) -> dict[int, int]:
     """{value: count} of non-negative ints, ascending."""
+    import numpy as np
+
     counts = np.bincount(values)
     keys = np.flatnonzero(counts)
     return dict(zip(keys.tolist(), counts[keys].tolist()))

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import heapq
 import math
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 from zflock.agent.faults.epochs import Epochs, adopt_seed
 from zflock.agent.faults.fates import ON_TIME, Fate, LinkFates
@@ -68,6 +70,8 @@ def late_ticks(delay: float, dt: float) -> int:
 
 def late_ticks_array(delays: np.ndarray, dt: float) -> np.ndarray:
     """:func:`late_ticks` of every delay (s) of ``delays`` (finite), as int64."""
+    import numpy as np  # here: the fate tables' form; an agent process holds no numpy
+
     return np.maximum(0.0, np.ceil(delays / dt - TICK_EPS)).astype(np.int64)
 
 

@@ -7,7 +7,9 @@ caller threads through. Delay models turn one uniform draw into a delay in secon
 
 Every model also has an array form for many messages at once (:meth:`Ramp.values`, the loss
 models' ``tables``, the delay models' ``seconds_many``), used by
-:mod:`agent.faults.fate_tables`; it computes the same floats by the same operations.
+:mod:`agent.faults.fate_tables`; it computes the same floats by the same operations. The
+array forms import numpy where they run: an agent process uses the scalar forms only, and
+without numpy (docs/limitations.md).
 A loss model's ``tables`` gives, per message and per state the message may meet (states
 coded 0..STATES-1, 0 the initial one), the next state and whether the message is lost.
 """
@@ -16,8 +18,10 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,8 @@ class Ramp:
 
     def values(self, t: np.ndarray) -> np.ndarray:
         """:meth:`at` of every time of ``t`` (s), by the same operations."""
+        import numpy as np
+
         pts = self.points
         t = np.asarray(t, dtype=float)
         out = np.full(t.shape, pts[-1][1])
@@ -77,6 +83,8 @@ class Bernoulli:
     STATES = 1
 
     def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        import numpy as np
+
         lost = u1 < self.p.values(t)
         return np.zeros((len(t), 1), dtype=np.int8), lost[:, None]
 
@@ -105,6 +113,8 @@ class GilbertElliott:
     STATES = 2  # 0 good, 1 bad
 
     def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        import numpy as np
+
         good_next = np.where(u1 < self.p.values(t), 1, 0)
         bad_next = np.where(u1 < self.r.values(t), 0, 1)
         lost = np.stack([u2 < self.one_minus_k.values(t), u2 < self.one_minus_h.values(t)], axis=1)
@@ -148,6 +158,8 @@ class FourState:
     STATES = 4  # state k + 1 of the chain
 
     def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        import numpy as np
+
         p13, p14, p23, p31, p32 = (r.values(t) for r in (self.p13, self.p14, self.p23, self.p31, self.p32))
         n = len(t)
         nxt = np.zeros((n, 4), dtype=np.int8)
@@ -182,6 +194,8 @@ class Pattern:
     STATES = 1
 
     def tables(self, u1: np.ndarray, u2: np.ndarray, seq: np.ndarray, t: np.ndarray):
+        import numpy as np
+
         lost = (seq % self.every == self.offset) if self.every > 0 else np.zeros(len(t), dtype=bool)
         for a, b in self.windows:
             lost = lost | ((a <= t) & (t < b))
@@ -202,6 +216,8 @@ class Constant:
     DRAWS = False  # u is not used
 
     def seconds_many(self, u: np.ndarray | None, t: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         return np.maximum(0.0, self.value.values(t))
 
 
@@ -219,6 +235,8 @@ class Uniform:
         return max(0.0, lo + u * (hi - lo))
 
     def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         lo, hi = self.low.values(t), self.high.values(t)
         return np.maximum(0.0, lo + u * (hi - lo))
 
@@ -226,6 +244,8 @@ class Uniform:
 def _each(seconds, u: np.ndarray, t: np.ndarray) -> np.ndarray:
     """The scalar model message by message: its quantile and power come from Python's libm,
     whose last bit numpy's vector functions need not reproduce."""
+    import numpy as np
+
     return np.array([seconds(a, b) for a, b in zip(u.tolist(), t.tolist())], dtype=float)
 
 
@@ -259,6 +279,8 @@ class TruncatedNormal:
         return max(0.0, min(max(mu + sd * normal.inv_cdf(q), lo), hi))
 
     def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         return _each(self.seconds, u, t)
 
 
@@ -277,6 +299,8 @@ class BoundedPareto:
         return lo / (1.0 - u * (1.0 - (lo / hi) ** k)) ** (1.0 / k)
 
     def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         return _each(self.seconds, u, t)
 
 
@@ -293,6 +317,8 @@ class Empirical:
         return self.samples[min(int(u * len(self.samples)), len(self.samples) - 1)]
 
     def seconds_many(self, u: np.ndarray, t: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         n = len(self.samples)
         return np.asarray(self.samples, dtype=float)[np.minimum((u * n).astype(np.int64), n - 1)]
 
