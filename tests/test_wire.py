@@ -162,3 +162,17 @@ def test_a_command_is_packed_as_float_blocks_of_little_endian_doubles(codec):
     body = msgpack.unpackb(codec.command(c))[5]
     assert body[0] == np.array([0.1, -0.3, 1 / 3, 1.0, 2.0, 3.0, 4.0], dtype="<f8").tobytes()
     assert body[1] == np.array([0.2, -0.4], dtype="<f8").tobytes()
+
+
+def test_float_blocks_are_little_endian_on_either_host(monkeypatch, codec):
+    # on a big-endian host array("d") is big-endian: the codec swaps both ways. Here (little
+    # endian) swapping anyway must give the byte-reversed doubles and decode them back
+    from zflock.agent import wire
+
+    assert wire._block([1.5, -2.25]) == struct.pack("<2d", 1.5, -2.25)
+    monkeypatch.setattr(wire, "_SWAP", True)
+    assert wire._block([1.5, -2.25]) == struct.pack(">2d", 1.5, -2.25)
+    assert wire._float_block(struct.pack(">2d", 1.5, -2.25), 2) == [1.5, -2.25]
+    e = Estimate(2, 7, [(0.1, 0.2)], (0.3, 0.4))
+    got = codec.decode(codec.estimate(e))[3]
+    assert (got.estimates, got.velocity) == ([(0.1, 0.2)], [0.3, 0.4])
