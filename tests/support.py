@@ -173,9 +173,10 @@ def fixed_bench_runs(monkeypatch) -> None:
         lambda s, src, folder, stack=None: fake_bench_run(250.0 if stack else next(rates["bare"])),
     )
     standalone = {"median": 45.0, "max": 45.0}
-    monkeypatch.setattr(bench_probes, "standalone_agents", lambda s, src, folder: {
-        "n": s.n, "command": "fixed", "peak_rss_mb": standalone, "image_peak_rss_mb": standalone,
-        "parse_peak_rss_mb": standalone, "pss_mb": standalone, "agents_with_numpy": 0})
+    figures = {"peak_rss_mb": standalone, "image_peak_rss_mb": standalone, "parse_peak_rss_mb": standalone,
+               "pss_mb": standalone, "agents_with_numpy": 0}
+    monkeypatch.setattr(bench_probes, "standalone_agents", lambda s, src, folder, realtime=None: {
+        "n": s.n, "command": "fixed", **figures, "realtime": {"n": s.n, **figures}})
     monkeypatch.setattr(bench, "reference_once", lambda s: {"ticks_per_s": 1000.0, "wall_s": 0.1})
     monkeypatch.setattr(bench, "vectorised_once", lambda s: {"ticks_per_s": 5000.0, "wall_s": 0.02})
 

@@ -159,6 +159,12 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
         assert _positive(alone[key]["median"]) and alone[key]["max"] >= alone[key]["median"], key
     assert alone["peak_rss_mb"]["max"] == max(alone["image_peak_rss_mb"]["max"], alone["parse_peak_rss_mb"]["max"])
     assert alone["agents_with_numpy"] == 0  # an agent process holds no numpy (its largest part)
+    # ... also on the realtime clock, as the systemd unit runs it
+    rt_alone = alone["realtime"]
+    assert rt_alone["n"] == 5 and rt_alone["agents_with_numpy"] == 0 and _positive(rt_alone["peak_rss_mb"]["max"])
+    assert len(list((runs / "standalone-n5" / "realtime" / "logs").glob("agent_*.out"))) == 5
+    assert (f"The same on the realtime clock (what the systemd unit runs), N = 5: peak RSS "
+            f"{rt_alone['peak_rss_mb']['max']:.1f} MB") in page.read_text()
     logs = runs / "standalone-n5" / "run" / "logs"
     assert len(list(logs.glob("agent_*.out"))) == 5 and not (logs / "zygote.log").exists()
     # the ceiling sends what a real run sends: same sizes per message kind

@@ -13,10 +13,11 @@ In one invocation on one machine, for each N (generated triangulated-lattice sce
 - reference: the in-process reference (:func:`tools.reference.run_reference`), and the
   vectorised one (:func:`tools.vectorised.run_vectorised`).
 
-Then one real run at the smallest N whose agents are started as on a robot, ``zflock agent``
-processes of their own (:func:`tools.bench_probes.standalone_agents`): their peak resident
-memory, of the whole process (the command line's parse before its exec included) and of the
-agent's image.
+Then two real runs at the smallest N, one lockstep and one realtime, whose agents are
+started as on a robot, ``zflock agent`` processes of their own
+(:func:`tools.bench_probes.standalone_agents`): their peak resident memory, of the whole
+process (the command line's parse before its exec included) and of the agent's image, and
+whether numpy came into it.
 
 Then realtime runs (agents at ``REALTIME_HZ``) in ascending N up to the first that misses
 ``REALTIME_MISSED_LIMIT`` of its deadlines, and the vectorised reference at
@@ -425,9 +426,11 @@ def run_bench(
         from zflock.tools import bench_probes
 
         scenario, source = scenarios[min(ns)]
-        log(f"standalone agents (zflock agent, as on a robot; not forked), N={min(ns)}")
+        log(f"standalone agents (zflock agent, as on a robot; not forked), N={min(ns)}, lockstep and realtime")
+        rt_alone = _lattice_file(root, min(ns), int(round(realtime_s / 0.01)) + 1, "standalone-realtime",
+                                 control_hz=REALTIME_HZ, sense_hz=REALTIME_SENSE_HZ)
         standalone = attempt(f"standalone N={min(ns)}", root / f"standalone-n{min(ns)}",
-                             lambda folder: bench_probes.standalone_agents(scenario, source, folder))
+                             lambda folder: bench_probes.standalone_agents(scenario, source, folder, rt_alone))
         realtime_runs = []
         for n in sorted(realtime_ns):
             rt_ticks = int(round(realtime_s / 0.01)) + 1

@@ -193,32 +193,49 @@ def profile_agent(scenario, source: Path, folder: Path, agent: int | None = None
     }
 
 
-def standalone_agents(scenario, source: Path, folder: Path) -> dict:
+def standalone_agents(scenario, source: Path, folder: Path, realtime=None) -> dict:
     """A real lockstep run of ``scenario`` whose agents are not forked but started as the
     systemd unit of deploy/ starts one, ``zflock agent`` (here ``python -m zflock.tools.cli
     agent``, the same entry point); each agent's peak resident memory, MB, from the summary
     it prints while alive: of the agent's image (``image_peak_rss_mb``, VmHWM), of its
     command line's parse before the exec (``parse_peak_rss_mb``, agent.options), the larger
     of the two (``peak_rss_mb``: the process's), and its PSS; and how many of the agents had
-    numpy in their image (``agents_with_numpy``: none, without a fault plan)."""
+    numpy in their image (``agents_with_numpy``: none, without a fault plan).
+
+    ``realtime``, a ``(scenario, source)`` on the realtime clock, is run the same way (what a
+    robot runs) and its figures are the ``realtime`` entry."""
+    from zflock.tools.bench import BenchError, real_once
+    from zflock.tools.launcher import launch_run
+
     # the launcher starts `python -m zflock.agent ARGS` when it forks no agents
     py = shlex.quote(sys.executable)
-    wrapper = _interpreter(folder, f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; '
-                                   f'exec {py} -m zflock.tools.cli agent "$@"; fi')
-    from zflock.tools.bench import BenchError, _agent_summaries, real_once
+    wrapper = str(_interpreter(folder, f'if [ "$1 $2" = "-m zflock.agent" ]; then shift 2; '
+                                       f'exec {py} -m zflock.tools.cli agent "$@"; fi'))
+    real_once(scenario, source, folder / "run", python=wrapper, fork_agents=False)
+    result = {"n": scenario.n, "command": "zflock agent --config FILE ... (python -m zflock.tools.cli agent)",
+              **_standalone_memory(folder / "run", scenario.n)}
+    if realtime is not None:
+        rt_scenario, rt_source = realtime
+        run = launch_run(rt_scenario, str(rt_source), folder / "realtime", python=wrapper, fork_agents=False)
+        if not run.ok:
+            raise BenchError(f"run {folder / 'realtime'}: {run.failure} (logs: {folder / 'realtime' / 'logs'})")
+        result["realtime"] = {"n": rt_scenario.n, **_standalone_memory(folder / "realtime", rt_scenario.n)}
+    return result
 
-    real_once(scenario, source, folder / "run", python=str(wrapper), fork_agents=False)
-    usages = [s["usage"] for s in _agent_summaries(folder / "run" / "logs")]
-    if len(usages) != scenario.n or not all(u and u.get("vm_hwm_kb") and u.get("parse_vm_hwm_kb") for u in usages):
-        raise BenchError(f"run {folder}: not every standalone agent reported its image's and its parse's peak")
+
+def _standalone_memory(run: Path, n: int) -> dict:
+    """The memory figures of :func:`standalone_agents` from the agents' summaries of ``run``."""
+    from zflock.tools.bench import BenchError, _agent_summaries
+
+    usages = [s["usage"] for s in _agent_summaries(run / "logs")]
+    if len(usages) != n or not all(u and u.get("vm_hwm_kb") and u.get("parse_vm_hwm_kb") for u in usages):
+        raise BenchError(f"run {run}: not every standalone agent reported its image's and its parse's peak")
 
     def mb(values_kb: list[int]) -> dict:
         values = [v / 1024.0 for v in values_kb]
         return {"median": float(np.median(values)), "max": max(values)}
 
     return {
-        "n": scenario.n,
-        "command": "zflock agent --config FILE ... (python -m zflock.tools.cli agent)",
         "peak_rss_mb": mb([max(u["vm_hwm_kb"], u["parse_vm_hwm_kb"]) for u in usages]),
         "image_peak_rss_mb": mb([u["vm_hwm_kb"] for u in usages]),
         "parse_peak_rss_mb": mb([u["parse_vm_hwm_kb"] for u in usages]),

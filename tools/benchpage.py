@@ -80,9 +80,17 @@ def _lockstep(result: dict) -> list[str]:
             f"alone {alone['parse_peak_rss_mb']['max']:.1f} MB, of the image alone "
             f"{alone['image_peak_rss_mb']['max']:.1f} MB; PSS median {alone['pss_mb']['median']:.1f} MB. Agents "
             f"with numpy in their image: {alone.get('agents_with_numpy', 'not measured')} (an agent imports it "
-            f"only for a fault plan's random fates)."
+            f"only for a fault plan's random fates)." + _realtime_alone(alone.get("realtime"))
         )]
     return lines
+
+
+def _realtime_alone(rt: dict | None) -> str:
+    if not rt:
+        return ""
+    return (f" The same on the realtime clock (what the systemd unit runs), N = {rt['n']}: peak RSS "
+            f"{rt['peak_rss_mb']['max']:.1f} MB (median {rt['peak_rss_mb']['median']:.1f}), agents with numpy: "
+            f"{rt['agents_with_numpy']}.")
 
 
 def _realtime(result: dict) -> list[str]:
