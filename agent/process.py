@@ -354,7 +354,9 @@ def _lockstep(cfg, codec, report, inputs, liveness, heartbeat, send_estimate, se
         # repeats cover the previous estimate too: a neighbour one tick behind still needs it
         previous = last_sent[-2] if len(last_sent) > 1 else last_sent[0]
         last_sent[:] = [previous, (send_estimate, codec.estimate(estimate)), (send_command, codec.command(command))]
-        for send, payload in last_sent[1:]:
+        # the command first: the world waits for it now, a neighbour for the estimate only once
+        # the world's next sensing has come (a put earlier on the lockstep's critical path)
+        for send, payload in (last_sent[2], last_sent[1]):
             send(payload)
         heartbeat.rest()  # the world has its command: nobody waits for this agent now
         now = time.monotonic()

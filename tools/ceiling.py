@@ -295,8 +295,9 @@ def ceiling_agent(cfg, transport) -> dict:
             senses.discard(tick)
             payload = codec.estimate(Estimate(me, tick + 1, zeros, velocity))
             estimate_bytes += len(payload)
-            send_estimate(payload)
+            # in the real agent's order (agent.process): the command the world waits for first
             send_command(codec.command(Command(me, tick, 0.0, 0.0, 0.0, u, zeros)))
+            send_estimate(payload)
             ticks += 1
     return {
         "agent": me,
