@@ -6,8 +6,8 @@ into bytes and back.
 
 Vectors and matrices are *array fields*: numpy arrays where the world computed them, and
 lists (rows as tuples) where an agent did or where :mod:`zflock.agent.wire` decoded them.
-An agent process holds no numpy, which is most of a standalone agent's memory
-(docs/limitations.md); :func:`as_list` reads either form.
+An agent process holds no numpy, which would be most of a standalone agent's memory
+(docs/benchmark-notes.md, "Memory"); :func:`as_list` reads either form.
 """
 
 from __future__ import annotations
