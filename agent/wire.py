@@ -6,8 +6,9 @@ vectors of the per-tick kinds (SENSE, ESTIMATE, COMMAND) travel as *float blocks
 bin values holding little-endian IEEE doubles, one block per message part, decoded with one
 ``array("d")`` instead of a msgpack float per element; other kinds carry plain floats and
 ints. Decoded vectors are lists of floats and matrices lists of row tuples (the codec, like
-the agent process, imports no numpy); encoders take those or numpy arrays. Sender 0 is the world; agents are 1..N. Decoding validates everything and raises
-:class:`WireError` with a short reason, which receivers count and drop.
+the agent process, imports no numpy); encoders take those or numpy arrays. Sender 0 is the
+world; agents are 1..N. Decoding validates everything and raises :class:`WireError` with a
+short reason, which receivers count and drop.
 """
 
 from __future__ import annotations
