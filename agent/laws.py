@@ -2,8 +2,9 @@
 
 Every function here is a function of arrays and frozen dataclasses only: no clock, no
 session, no hidden state. The module imports no numpy (the agent process holds none): the
-array laws take numpy arrays and use only their methods; the scalar ones take floats. All vectors of one call are expressed in one common frame (the
-agent's working frame), so the laws never need to know which frame that is.
+array laws take numpy arrays and use only their methods; the scalar ones take floats. All
+vectors of one call are expressed in one common frame (the agent's working frame), so the
+laws never need to know which frame that is.
 """
 
 from __future__ import annotations

@@ -118,7 +118,8 @@ def test_agents_fetch_their_config_and_the_watchdog_stops_a_robot_while_the_worl
     )
     # a robot's agent process holds no numpy (most of its memory else): none of the five
     # ever imported it, the one driving a serial body included
-    assert [json.loads((logs / f"agent_{i}.out").read_text())["usage"]["numpy_loaded"] for i in range(1, 6)] == [False] * 5
+    summaries = [json.loads((logs / f"agent_{i}.out").read_text()) for i in range(1, 6)]
+    assert [s["usage"]["numpy_loaded"] for s in summaries] == [False] * 5
     assert project_processes() == []
 
 

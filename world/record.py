@@ -99,7 +99,8 @@ class Recorder:
             "tick": tick,
             "t": self.t[tick],
             "poses": w.poses.ravel().tolist(),
-            "commands": [[c.sender, c.v, c.w, c.theta_tilde, *c.u, *(x for row in c.estimates for x in row)] for c in commands],
+            "commands": [[c.sender, c.v, c.w, c.theta_tilde, *c.u, *(x for row in c.estimates for x in row)]
+                         for c in commands],
         }
         if self.target is not None:
             entry["target"] = w.target.position.tolist()
