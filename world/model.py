@@ -13,7 +13,7 @@ import numpy as np
 from zflock.agent.messages import Command, Sensing
 from zflock.world.kinematics import clamp_inputs, unicycle_step, wrap_angles
 from zflock.world.scenario import Scenario
-from zflock.world.sensing import measure, proximity, to_body, walls
+from zflock.world.sensing import heading_turns, measure, proximity, to_body, walls
 
 
 class WorldModel:
@@ -109,7 +109,8 @@ class WorldModel:
         operations on the arcs of all agents together, so the same numbers."""
         poses, src, dst = self.poses, self._src, self._dst
         theta = poses[:, 2]
-        c, s = np.cos(theta)[src], np.sin(theta)[src]
+        c, s = heading_turns(theta)
+        c, s = c[src], s[src]
         offsets = poses[dst] - poses[src]
         x, y = offsets[:, 0], offsets[:, 1]
         rel_body = np.empty((src.size, 2))

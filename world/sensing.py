@@ -29,11 +29,17 @@ class NoiseModel:
         return self.range_std > 0 or self.bearing_std > 0 or self.heading_std > 0
 
 
+def heading_turns(headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (N,) of every heading (N,) rad, by math's functions: the ones the agents'
+    step turns back with (numpy's vector functions need not agree with them in the last bit
+    on every machine)."""
+    values = headings.tolist()
+    return np.array([math.cos(h) for h in values]), np.array([math.sin(h) for h in values])
+
+
 def to_body(vectors: np.ndarray, heading: float) -> np.ndarray:
     """World-frame vectors (..., 2) in the body frame of an agent with ``heading`` (rad)."""
-    # math's cos and sin, as the agent's step turns them back with (numpy's vector functions
-    # need not agree with them in the last bit on every machine)
-    c, s = math.cos(heading), math.sin(heading)
+    c, s = math.cos(heading), math.sin(heading)  # as heading_turns
     return np.stack([c * vectors[..., 0] + s * vectors[..., 1], -s * vectors[..., 0] + c * vectors[..., 1]], axis=-1)
 
 
