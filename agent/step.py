@@ -116,21 +116,29 @@ def outgoing_estimate(cfg: AgentConfig, state: AgentState, tick: int) -> Estimat
     return Estimate(sender=cfg.agent_id, tick=tick, estimates=state.estimates, velocity=state.velocity)
 
 
+def _rotated(c: float, s: float, rows) -> list[tuple[float, float]]:
+    """Vectors (k, 2) turned by the angle whose cos and sin are ``c``, ``s``: Rot r."""
+    return [(c * x - s * y, s * x + c * y) for x, y in rows]
+
+
+def _turns(sensing: Sensing) -> list[tuple[float, float]]:
+    """cos and sin of theta_j - theta_i for each neighbour: what turns j's frame into ours."""
+    return [(math.cos(a), math.sin(a)) for a in as_list(sensing.rel_headings)]
+
+
 def _working_vectors(cfg: AgentConfig, sensing: Sensing, body_vectors: Array) -> list[tuple[float, float]]:
     """Body-frame vectors (k, 2) expressed in the working frame: Rot(compass) r."""
     rows = [(x, y) for x, y in as_list(body_vectors)]
     if not cfg.compass:
         return rows
-    c, s = math.cos(sensing.compass), math.sin(sensing.compass)
-    return [(c * x - s * y, s * x + c * y) for x, y in rows]
+    return _rotated(math.cos(sensing.compass), math.sin(sensing.compass), rows)
 
 
 def _from_neighbours(cfg: AgentConfig, sensing: Sensing, vectors: list) -> list[list[tuple[float, float]]]:
     """Neighbour vectors (m, K, 2) in their senders' frames -> our working frame."""
     if cfg.compass:
         return [[(x, y) for x, y in rows] for rows in vectors]
-    turns = [(math.cos(a), math.sin(a)) for a in as_list(sensing.rel_headings)]
-    return [[(c * x - s * y, s * x + c * y) for x, y in rows] for (c, s), rows in zip(turns, vectors)]
+    return [_rotated(c, s, rows) for (c, s), rows in zip(_turns(sensing), vectors)]
 
 
 def agent_step(
@@ -215,14 +223,14 @@ def create_agent_step(cfg: AgentConfig) -> Callable[..., StepResult]:
             # body-frame vectors turned into the compass frame: Rot(heading) r
             p_ij = [(-(ch * x - sh * y), -(sh * x + ch * y)) for x, y in as_list(sensing.rel_positions)]
             if refs is not None:
-                refs = [[ch * x - sh * y, sh * x + ch * y] for x, y in refs]
+                refs = _rotated(ch, sh, refs)
         else:
             heading = 0.0
             p_ij = [(-x, -y) for x, y in as_list(sensing.rel_positions)]
             # neighbour j's vectors turned from its frame into ours by theta_j - theta_i
-            turns = [(cos(a), sin(a)) for a in as_list(sensing.rel_headings)]
-            nbr_est = [[[c * x - s * y, s * x + c * y] for x, y in rows] for (c, s), rows in zip(turns, nbr_est)]
-            nbr_vel = [[c * x - s * y, s * x + c * y] for (c, s), (x, y) in zip(turns, nbr_vel)]
+            turns = _turns(sensing)
+            nbr_est = [_rotated(c, s, rows) for (c, s), rows in zip(turns, nbr_est)]
+            nbr_vel = [(c * x - s * y, s * x + c * y) for (c, s), (x, y) in zip(turns, nbr_vel)]
         z = [px * px + py * py - dd for (px, py), dd in zip(p_ij, d_sq)]
         if present is not None:
             keep = present
