@@ -72,7 +72,7 @@ class _TimingBatch:
             list(late),
             list(compute),
             list(ticks),
-            [list(a) for a in ages],
+            list(ages),
         )
 
 
