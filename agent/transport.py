@@ -20,6 +20,10 @@ CLIENT_CONNECT_S = 30
 CHANNEL_CAPACITY = 4096  # samples a channel holds before Zenoh's receiving thread waits for the loop
 WAKE_TOKEN_BYTES = 16  # a channel's wake payload: random, so no message from the network is taken for one
 UDP_HANDSHAKE_MS = 1000
+# Zenoh's receive, accept and network tasks on its one app worker thread; transmission keeps
+# its own. A process of a run has a few links and a few messages a tick: handing each from
+# thread to thread costs more wake-ups than the work (benchmark-notes.md, "Zenoh's runtime").
+RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 
 
 def zenoh_config(
@@ -29,8 +33,9 @@ def zenoh_config(
     config_file: str | None = None,
     gossip: bool = True,
     connect_wait_s: float | None = None,
+    runtime: str | None = RUNTIME,
 ) -> zenoh.Config:
-    """The one place a Zenoh config is built.
+    """The one place a Zenoh config is built, and this process's Zenoh runtime chosen.
 
     Multicast scouting is off (reproducible runs that never leave the given endpoints), and
     ``open`` does not wait for scouted peers (it returns in milliseconds; readiness is proven
@@ -42,7 +47,14 @@ def zenoh_config(
     ``connect`` endpoints and to those that connect to it (a run linked along its graph).
     ``connect_wait_s`` makes the process keep trying its endpoints that long, whatever its
     mode (a robot may boot before its router, a TLS handshake on a loaded host can fail once).
+    ``runtime`` is the Zenoh runtime of the sessions this process opens (``ZENOH_RUNTIME``,
+    which Zenoh reads when the process's first session opens; a value the user set is kept);
+    None leaves Zenoh's own defaults (the bench's bare pattern).
     """
+    if runtime is None:
+        os.environ.pop("ZENOH_RUNTIME", None)
+    else:
+        os.environ.setdefault("ZENOH_RUNTIME", runtime)
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if mode is not None or not config_file:
         conf.insert_json5("mode", json.dumps(mode or "peer"))

@@ -51,11 +51,12 @@ def test_the_ablation_pairs_each_step_with_the_one_it_adds_to(monkeypatch):
     steps = {s["step"]: s for s in ablation["steps"]}
     assert list(steps) == ["bare", *(f"+ {name}" for name in ABLATION), "ceiling", "real"]
     assert steps["bare"]["against"] is None and steps["bare"]["by_n"]["5"]["over_bare"] == 1.0
-    first = steps["+ envelope"]["by_n"]["5"]
-    assert steps["+ envelope"]["against"] == "bare"
+    first = steps["+ runtime"]["by_n"]["5"]
+    assert steps["+ runtime"]["against"] == "bare"
     assert first["ticks_per_s"] == 250.0
     np.testing.assert_allclose(first["over_against_per_repeat"], [250 / 400, 250 / 500, 250 / 600])
     assert first["over_bare"] == pytest.approx(0.5) and first["over_against"] == pytest.approx(0.5)
+    assert steps["+ envelope"]["against"] == "+ runtime"
     assert steps["+ transport"]["by_n"]["5"]["over_against"] == 1.0
     assert steps["+ deadlines"]["against"] == "+ heartbeats"
     assert steps["ceiling"]["against"] == "+ zygote"
@@ -66,7 +67,8 @@ def test_the_ablation_pairs_each_step_with_the_one_it_adds_to(monkeypatch):
     page = bench_markdown(result)
     assert "## Ablation: from bare Zenoh to a real run" in page
     assert "| step | against | N = 5 |" in page
-    assert "| + envelope | bare | 250 (x0.50, x0.50) |" in page
+    assert "| + runtime | bare | 250 (x0.50, x0.50) |" in page
+    assert "| + envelope | + runtime | 250 (x0.50, x1.00) |" in page
     assert "| ceiling | + zygote | 200 (x0.40, x0.80) |" in page
     assert "| real | + deadlines | 60 (x0.12, x0.24) |" in page
 

@@ -1,8 +1,9 @@
 import json
+import os
 
 import pytest
 
-from zflock.agent.transport import zenoh_config
+from zflock.agent.transport import RUNTIME, zenoh_config
 
 
 def test_zenoh_config_has_no_multicast_and_the_endpoints():
@@ -144,3 +145,48 @@ def test_an_empty_payload_is_data_not_a_wake():
         channel.wake()
         assert channel.recv() == ("t/sense/1", b"")  # counted by the receiver as undecodable
         assert channel.recv() is None
+
+
+def test_zenoh_config_chooses_the_runtime_unless_the_user_did(monkeypatch):
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    zenoh_config("peer")
+    assert os.environ["ZENOH_RUNTIME"] == RUNTIME
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")
+    zenoh_config("peer")
+    assert os.environ["ZENOH_RUNTIME"] == "(app: (worker_threads: 2))"
+    zenoh_config("peer", runtime=None)
+    assert "ZENOH_RUNTIME" not in os.environ
+
+
+# Two linked sessions in a fresh interpreter exchange a sample, then name the threads Zenoh started.
+_THREADS_OF_A_LINKED_PROCESS = """
+import os, socket, sys, zenoh
+from zflock.agent.transport import RUNTIME, zenoh_config
+runtime = None if sys.argv[1] == "zenoh" else RUNTIME
+with socket.socket() as s:
+    s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]
+a = zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"], gossip=False, runtime=runtime))
+b = zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"], gossip=False, runtime=runtime))
+sub = a.declare_subscriber("zflock/test/runtime", zenoh.handlers.FifoChannel(16))
+pub = b.declare_publisher("zflock/test/runtime")
+while sub.try_recv() is None:
+    pub.put(b"x")
+names = {open(f"/proc/self/task/{t}/comm").read().strip().rsplit("-", 1)[0] for t in os.listdir("/proc/self/task")}
+sub.undeclare(); pub.undeclare(); b.close(); a.close()
+print(" ".join(sorted(n for n in names if n in ("app", "acc", "net", "rx", "tx"))))
+"""
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("runtime, threads", [("project", "app tx"), ("zenoh", "acc app net rx tx")])
+def test_a_process_receives_on_zenoh_s_app_thread_and_sends_on_its_own(runtime, threads):
+    """Zenoh's receive, accept and network tasks run on its app worker (RUNTIME); with
+    Zenoh's defaults (runtime=None, the bench's bare pattern) each has threads of its own."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    done = subprocess.run([sys.executable, "-c", _THREADS_OF_A_LINKED_PROCESS, runtime], capture_output=True,
+                          text=True, timeout=60, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == threads

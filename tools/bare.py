@@ -11,7 +11,7 @@ declares its liveliness token; the world starts once every token is there.
 and a real run add to that pattern, so that the bench can measure the cost of each
 (:data:`ABLATION`, :func:`ablation_steps`). With every switch off it is the bare pattern:
 samples taken with ``FifoChannel`` + ``recv()`` on the loop's own thread, small msgpack maps,
-Zenoh's default publishers, agents connecting to the world only and gossip linking the rest
+Zenoh's default runtime and publishers, agents connecting to the world only and gossip linking the rest
 (a full mesh), every agent its own interpreter, no heartbeats.
 
 ``python -m zflock.tools.bare world|agent ...`` are the two processes (started and supervised
@@ -34,7 +34,7 @@ from zflock.agent.config import AgentConfig
 from zflock.agent.heartbeat import Heartbeat
 from zflock.agent.lifecycle import cpu_since, cpu_times
 from zflock.agent.readiness import Backoff
-from zflock.agent.transport import ZenohTransport
+from zflock.agent.transport import RUNTIME, ZenohTransport
 from zflock.agent.wire import WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
 from zflock.tools.ceiling import (
     EXIT_GRACE_S, READY_TIMEOUT_S, RETRY_S, CeilingError, _header, _sensing_template, pattern_parser, pattern_process,
@@ -51,6 +51,8 @@ QUEUE_CAP = 4096  # FifoChannel capacity: far more than one tick's messages on a
 class Stack:
     """What is added to the bare pattern; every switch off is bare Zenoh."""
 
+    runtime: bool = False
+    """The project's Zenoh runtime (:data:`agent.transport.RUNTIME`), not Zenoh's default."""
     envelope: bool = False
     """The project's envelope (:class:`agent.wire.Codec`) with real-sized bodies, not small maps."""
     transport: bool = False
@@ -89,9 +91,9 @@ class Stack:
         return tuple(a for name in self.names() for a in ("--with", name))
 
 
-# in the order the ablation adds them: the ceiling's messaging first, then how processes are
-# linked and started, then what only a real run has
-ABLATION = ("envelope", "transport", "graph", "zygote", "heartbeats", "deadlines")
+# in the order the ablation adds them: the Zenoh runtime (a setting, not code), the ceiling's
+# messaging, then how processes are linked and started, then what only a real run has
+ABLATION = ("runtime", "envelope", "transport", "graph", "zygote", "heartbeats", "deadlines")
 
 
 def ablation_steps() -> list[tuple[str, Stack]]:
@@ -384,8 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = pattern_parser("zflock.tools.bare", "one process of a bare-Zenoh run")
     parser.add_argument("--with", dest="switches", action="append", default=[], choices=ABLATION)
     args = parser.parse_args(argv)
-    conf = pattern_process(args)
     stack = Stack.of(args.switches)
+    conf = pattern_process(args, runtime=RUNTIME if stack.runtime else None)
     try:
         with zenoh.open(conf) as session, ZenohTransport(session) as transport:
             if args.role == "world":

@@ -41,7 +41,7 @@ from zflock.agent.lifecycle import (
     cpu_since, cpu_ticks, cpu_times, die_with_parent, end_on_signals, process_usage,
 )
 from zflock.agent.readiness import Backoff, probe_until_ready, resend_until
-from zflock.agent.transport import ZenohTransport, zenoh_config
+from zflock.agent.transport import RUNTIME, ZenohTransport, zenoh_config
 from zflock.agent.wire import WIRE_VERSION, WORLD_ID, Codec, Command, Estimate, Keys, Kind, Sensing
 from zflock.agent.zygote import Zygote, ZygoteError
 from zflock.world.scenario_file import load_scenario
@@ -322,12 +322,12 @@ def pattern_parser(module: str, description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def pattern_process(args) -> zenoh.Config:
+def pattern_process(args, runtime: str | None = RUNTIME) -> zenoh.Config:
     """Set up a process of :func:`pattern_parser`'s ``args``: it ends on signals and with its
-    parent; returns its Zenoh config."""
+    parent; returns its Zenoh config (with ``runtime``, as :func:`agent.transport.zenoh_config`)."""
     end_on_signals()
     die_with_parent(args.parent_pid)
-    return zenoh_config("peer", listen=args.listen, connect=args.connect, gossip=args.gossip)
+    return zenoh_config("peer", listen=args.listen, connect=args.connect, gossip=args.gossip, runtime=runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
