@@ -49,12 +49,12 @@ def zenoh_config(
     mode (a robot may boot before its router, a TLS handshake on a loaded host can fail once).
     ``runtime`` is the Zenoh runtime of the sessions this process opens (``ZENOH_RUNTIME``,
     which Zenoh reads when the process's first session opens; a value the user set is kept);
-    None leaves Zenoh's own defaults (the bench's bare pattern).
+    None: Zenoh's own default, or the user's (a router, the bench's bare pattern).
     """
-    if runtime is None:
-        os.environ.pop("ZENOH_RUNTIME", None)
-    else:
+    if runtime is not None:
         os.environ.setdefault("ZENOH_RUNTIME", runtime)
+    elif os.environ.get("ZENOH_RUNTIME") == RUNTIME:
+        del os.environ["ZENOH_RUNTIME"]  # inherited from a process of the project, not the user's
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if mode is not None or not config_file:
         conf.insert_json5("mode", json.dumps(mode or "peer"))

@@ -184,7 +184,7 @@ def test_quick_bench_end_to_end_writes_complete_json(tmp_path):
             f"{r['real']['ticks_per_s']:.0f} | ") in text
     # the ablation: every step ran at N = 5, side by side with bare, ceiling and real
     ablation = data["ablation"]
-    assert ablation["ns"] == [5] and len(ablation["steps"]) == 9
+    assert ablation["ns"] == [5] and len(ablation["steps"]) == 10  # bare, 7 switches, ceiling, real
     for step in ablation["steps"]:
         cell = step["by_n"]["5"]
         assert _positive(cell["ticks_per_s"]) and _positive(cell["over_bare"]), step["step"]

@@ -154,6 +154,9 @@ def test_zenoh_config_chooses_the_runtime_unless_the_user_did(monkeypatch):
     monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")
     zenoh_config("peer")
     assert os.environ["ZENOH_RUNTIME"] == "(app: (worker_threads: 2))"
+    zenoh_config("peer", runtime=None)  # Zenoh's default, or the user's: kept
+    assert os.environ["ZENOH_RUNTIME"] == "(app: (worker_threads: 2))"
+    monkeypatch.setenv("ZENOH_RUNTIME", RUNTIME)  # inherited from a process of the project
     zenoh_config("peer", runtime=None)
     assert "ZENOH_RUNTIME" not in os.environ
 
@@ -190,3 +193,35 @@ def test_a_process_receives_on_zenoh_s_app_thread_and_sends_on_its_own(runtime, 
                           text=True, timeout=60, env=env)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == threads
+
+
+@pytest.mark.processes
+def test_a_router_keeps_zenoh_s_own_runtime_when_a_process_of_the_project_starts_it():
+    """A router forwards for every link of a run: started with the runtime a parent of the
+    project set (inherited ZENOH_RUNTIME), it still receives on Zenoh's own rx threads."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    router = subprocess.Popen([sys.executable, "-m", "zflock.tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              env={**os.environ, "ZENOH_RUNTIME": RUNTIME}, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        with zenoh.open(zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as session:
+            session.put("zflock/test/router", b"x")
+            names: set[str] = set()
+            deadline = time.monotonic() + 30
+            while "rx" not in names and time.monotonic() < deadline:
+                names = {open(f"/proc/{router.pid}/task/{t}/comm").read().strip().rsplit("-", 1)[0]
+                         for t in os.listdir(f"/proc/{router.pid}/task")}
+                time.sleep(0.05)
+        assert {"rx", "acc", "net"} <= names
+    finally:
+        router.terminate()
+        assert router.wait(timeout=30) == 0, router.stderr.read()

@@ -53,7 +53,9 @@ def router_command(
     from zflock.agent.transport import zenoh_config, zenoh_error_line
 
     try:
-        conf = zenoh_config("router", listen=listen or None, connect=connect or None, config_file=config)
+        # a router forwards for every link of a run, on a base station that may have cores to spare
+        conf = zenoh_config("router", listen=listen or None, connect=connect or None, config_file=config,
+                            runtime=None)
     except zenoh.ZError as exc:
         print(f"error: --config {config}: not a Zenoh config: {zenoh_error_line(exc)}", file=sys.stderr)
         return 2
