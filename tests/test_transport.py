@@ -163,7 +163,7 @@ def test_zenoh_config_chooses_the_runtime_unless_the_user_did(monkeypatch):
 
 # Two linked sessions in a fresh interpreter exchange a sample, then name the threads Zenoh started.
 _THREADS_OF_A_LINKED_PROCESS = """
-import os, socket, sys, zenoh
+import os, socket, sys, time, zenoh
 from zflock.agent.transport import RUNTIME, zenoh_config
 runtime = None if sys.argv[1] == "zenoh" else RUNTIME
 with socket.socket() as s:
@@ -172,8 +172,9 @@ a = zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"], gossip=Fal
 b = zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"], gossip=False, runtime=runtime))
 sub = a.declare_subscriber("zflock/test/runtime", zenoh.handlers.FifoChannel(16))
 pub = b.declare_publisher("zflock/test/runtime")
-while sub.try_recv() is None:
+while sub.try_recv() is None:  # until the link is up (the test's timeout bounds it)
     pub.put(b"x")
+    time.sleep(0.01)
 names = {open(f"/proc/self/task/{t}/comm").read().strip().rsplit("-", 1)[0] for t in os.listdir("/proc/self/task")}
 sub.undeclare(); pub.undeclare(); b.close(); a.close()
 print(" ".join(sorted(n for n in names if n in ("app", "acc", "net", "rx", "tx"))))
