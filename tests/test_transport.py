@@ -1,9 +1,15 @@
 import json
 import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
+import zenoh
 
 from zflock.agent.transport import RUNTIME, zenoh_config
+from zflock.tools.launcher import free_port
 
 
 def test_zenoh_config_has_no_multicast_and_the_endpoints():
@@ -29,8 +35,6 @@ def test_zenoh_errors_become_one_readable_line():
 @pytest.mark.processes
 def test_port_in_use_is_one_line_from_the_world(tmp_path):
     import socket
-    import subprocess
-    import sys
 
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -51,8 +55,6 @@ def test_port_in_use_is_one_line_from_the_world(tmp_path):
 def test_an_unreachable_router_is_one_line_exit_2(tmp_path, command):
     """A client whose endpoint has nothing listening: one line, exit 2, nothing left."""
     import socket
-    import subprocess
-    import sys
 
     from tests.support import project_processes
     from zflock.world.scenario_file import load_scenario
@@ -84,18 +86,14 @@ def test_an_unreachable_router_is_one_line_exit_2(tmp_path, command):
 
 
 def _session(listen=(), connect=()):
-    import zenoh
-
     return zenoh.open(zenoh_config("peer", listen=list(listen), connect=list(connect)))
 
 
 @pytest.mark.processes
 def test_a_zenoh_channel_receives_on_the_callers_thread_and_its_wake_stays_in_the_session():
     import threading
-    import time
 
     from zflock.agent.transport import ZenohTransport
-    from zflock.tools.launcher import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with _session(listen=[ep]) as s1, _session(connect=[ep]) as s2, \
@@ -161,23 +159,32 @@ def test_zenoh_config_chooses_the_runtime_unless_the_user_did(monkeypatch):
     assert "ZENOH_RUNTIME" not in os.environ
 
 
-# Two linked sessions in a fresh interpreter exchange a sample, then name the threads Zenoh started.
-_THREADS_OF_A_LINKED_PROCESS = """
-import os, socket, sys, time, zenoh
+ZENOH_THREADS = ("acc", "app", "net", "rx", "tx")
+
+
+def _zenoh_threads(pid: int) -> str:
+    """The kinds of Zenoh runtime thread process ``pid`` runs ("rx" for rx-0, rx-1, ...)."""
+    names = {Path(t, "comm").read_text().strip().rsplit("-", 1)[0] for t in Path(f"/proc/{pid}/task").iterdir()}
+    return " ".join(sorted(names & set(ZENOH_THREADS)))
+
+
+# Two linked sessions in one fresh interpreter exchange a sample, say so, and stay open until
+# their standard input closes (while the test reads their threads).
+_LINKED_PROCESS = """
+import sys, time, zenoh
 from zflock.agent.transport import RUNTIME, zenoh_config
 runtime = None if sys.argv[1] == "zenoh" else RUNTIME
-with socket.socket() as s:
-    s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]
-a = zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"], gossip=False, runtime=runtime))
-b = zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"], gossip=False, runtime=runtime))
+listen = [f"tcp/127.0.0.1:{sys.argv[2]}"]
+a = zenoh.open(zenoh_config("peer", listen=listen, gossip=False, runtime=runtime))
+b = zenoh.open(zenoh_config("peer", connect=listen, gossip=False, runtime=runtime))
 sub = a.declare_subscriber("zflock/test/runtime", zenoh.handlers.FifoChannel(16))
 pub = b.declare_publisher("zflock/test/runtime")
 while sub.try_recv() is None:  # until the link is up (the test's timeout bounds it)
     pub.put(b"x")
     time.sleep(0.01)
-names = {open(f"/proc/self/task/{t}/comm").read().strip().rsplit("-", 1)[0] for t in os.listdir("/proc/self/task")}
+print("linked", flush=True)
+sys.stdin.read()
 sub.undeclare(); pub.undeclare(); b.close(); a.close()
-print(" ".join(sorted(n for n in names if n in ("app", "acc", "net", "rx", "tx"))))
 """
 
 
@@ -186,43 +193,33 @@ print(" ".join(sorted(n for n in names if n in ("app", "acc", "net", "rx", "tx")
 def test_a_process_receives_on_zenoh_s_app_thread_and_sends_on_its_own(runtime, threads):
     """Zenoh's receive, accept and network tasks run on its app worker (RUNTIME); with
     Zenoh's defaults (runtime=None, the bench's bare pattern) each has threads of its own."""
-    import subprocess
-    import sys
-
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    done = subprocess.run([sys.executable, "-c", _THREADS_OF_A_LINKED_PROCESS, runtime], capture_output=True,
-                          text=True, timeout=60, env=env)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == threads
+    with subprocess.Popen([sys.executable, "-c", _LINKED_PROCESS, runtime, str(free_port())], env=env, text=True,
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as linked:
+        try:
+            assert linked.stdout.readline() == "linked\n", linked.stderr.read()
+            assert _zenoh_threads(linked.pid) == threads
+        finally:
+            linked.stdin.close()
+            assert linked.wait(timeout=30) == 0, linked.stderr.read()
 
 
 @pytest.mark.processes
 def test_a_router_keeps_zenoh_s_own_runtime_when_a_process_of_the_project_starts_it():
     """A router forwards for every link of a run: started with the runtime a parent of the
     project set (inherited ZENOH_RUNTIME), it still receives on Zenoh's own rx threads."""
-    import socket
-    import subprocess
-    import sys
-    import time
-
-    import zenoh
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    router = subprocess.Popen([sys.executable, "-m", "zflock.tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "zflock.tools.cli", "router", "--listen", endpoint],
                               env={**os.environ, "ZENOH_RUNTIME": RUNTIME}, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True)
     try:
-        with zenoh.open(zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as session:
+        with zenoh.open(zenoh_config("client", connect=[endpoint])) as session:
             session.put("zflock/test/router", b"x")
-            names: set[str] = set()
+            # the router's rx threads start with its first link, which the client's open awaits
             deadline = time.monotonic() + 30
-            while "rx" not in names and time.monotonic() < deadline:
-                names = {open(f"/proc/{router.pid}/task/{t}/comm").read().strip().rsplit("-", 1)[0]
-                         for t in os.listdir(f"/proc/{router.pid}/task")}
+            while "rx" not in _zenoh_threads(router.pid) and time.monotonic() < deadline:
                 time.sleep(0.05)
-        assert {"rx", "acc", "net"} <= names
+            assert _zenoh_threads(router.pid) == "acc app net rx tx"
     finally:
         router.terminate()
         assert router.wait(timeout=30) == 0, router.stderr.read()
